@@ -1,0 +1,394 @@
+"""Camera and pose math — the one place for it in fastunc.
+
+Conventions (see ``fastunc/__init__.py`` and ``docs/DESIGN.md``):
+
+* ``c2w`` is a 4x4 camera-to-world matrix, OpenCV camera axes (x right, y down, z forward), metres.
+  A camera-frame point ``p_c`` maps to the world as ``p_w = R p_c + t`` with ``R = c2w[:3, :3]``,
+  ``t = c2w[:3, 3]`` (the camera centre).
+* ``K`` is the 3x3 pinhole intrinsics ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in *continuous* pixel
+  coordinates where pixel ``(u, v)`` (column, row) covers ``[u, u+1) x [v, v+1)``; its centre is
+  ``(u + 0.5, v + 0.5)``.  So ``cx = W / 2`` is the exact image centre, and downscaling by ``D``
+  divides ``fx, fy, cx, cy`` by ``D`` with no half-pixel shift (:func:`scale_intrinsics`).
+* depth is z-depth (along the optical axis), 0 where invalid; a ray parameter ``t`` is distance
+  along a unit direction, so ``z = t * dz`` with ``dz`` the direction's camera-frame z-component.
+* quaternions are in TUM order ``(qx, qy, qz, qw)``, Hamilton convention, unit norm.
+
+Everything here is numpy (float64 for poses, float32 for per-pixel arrays) except
+:func:`pixel_rays_torch`, which builds rays directly as torch tensors (any device, differentiable
+in ``c2w``) for the training and rendering loops.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "ROTATION_TOL",
+    "check_intrinsics",
+    "check_pose",
+    "pixel_rays",
+    "pixel_rays_torch",
+    "backproject",
+    "project",
+    "transform_points",
+    "invert_pose",
+    "scale_intrinsics",
+    "quat_to_rotmat",
+    "rotmat_to_quat",
+    "orthonormality_error",
+    "orthonormalize_rotation",
+    "opengl_to_opencv",
+    "opencv_to_opengl",
+    "look_at",
+    "rotation_error_deg",
+    "translation_error",
+    "pose_errors",
+]
+
+# Default tolerance on ||R^T R - I||_F for accepting (and re-orthonormalising) a rotation.
+# Real 7-Scenes poses are orthonormal only to ~1e-4; 1e-2 leaves margin but refuses e.g. a scaled
+# or sheared matrix, or a typo in one entry.
+ROTATION_TOL = 1e-2
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+
+
+def check_intrinsics(K, *, what: str = "K") -> np.ndarray:
+    """Return ``K`` as a float64 [3, 3] array after checking it is a finite pinhole matrix.
+
+    Raises ValueError (naming ``what``, e.g. a file path) on a wrong shape, NaN/inf, a non-positive
+    focal length, or a last row other than ``(0, 0, 1)``.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"{what}: intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{what}: intrinsics contain NaN or inf: {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"{what}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError(f"{what}: last row of intrinsics must be (0, 0, 1), got {K[2].tolist()}")
+    return K
+
+
+def check_pose(c2w, *, what: str = "pose", tol: float = ROTATION_TOL) -> np.ndarray:
+    """Return a validated float64 [4, 4] camera-to-world pose with an exactly orthonormal rotation.
+
+    Checks shape, finiteness and the last row ``(0, 0, 0, 1)``, then re-orthonormalises the rotation
+    with :func:`orthonormalize_rotation` (ValueError beyond ``tol``).  ``what`` names the source
+    (file and line) in error messages.
+    """
+    c2w = np.asarray(c2w, dtype=np.float64)
+    if c2w.shape == (3, 4):
+        c2w = np.vstack([c2w, [0.0, 0.0, 0.0, 1.0]])
+    if c2w.shape != (4, 4):
+        raise ValueError(f"{what}: pose must be 4x4 (or 3x4), got shape {c2w.shape}")
+    if not np.all(np.isfinite(c2w)):
+        raise ValueError(f"{what}: pose contains NaN or inf")
+    if not np.allclose(c2w[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise ValueError(f"{what}: last row of a pose must be (0, 0, 0, 1), got {c2w[3].tolist()}")
+    out = c2w.copy()
+    out[:3, :3] = orthonormalize_rotation(c2w[:3, :3], tol=tol, what=what)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# rays, back-projection, projection
+
+
+def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates ``(u + 0.5, v + 0.5)`` as float64 [H, W] arrays (row-major)."""
+    v, u = np.meshgrid(np.arange(H, dtype=np.float64) + 0.5, np.arange(W, dtype=np.float64) + 0.5,
+                       indexing="ij")
+    return u, v
+
+
+def pixel_rays(K, c2w, H: int, W: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays through every pixel centre of an ``H x W`` image, in row-major pixel order.
+
+    Args:
+        K: [3, 3] intrinsics.
+        c2w: [4, 4] camera-to-world pose (OpenCV axes).
+        H, W: image size in pixels.
+
+    Returns:
+        origins: [H*W, 3] float32, the camera centre repeated.
+        dirs:    [H*W, 3] float32 unit directions in the world frame.
+        dz:      [H*W] float32, z-component of each unit direction in the *camera* frame, so that a
+                 sample at distance ``t`` along the ray has z-depth ``t * dz`` (and a pixel with
+                 z-depth ``z`` is hit at ``t = z / dz``).
+
+    Pixel ``i`` is ``(v, u) = divmod(i, W)``.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    c2w = np.asarray(c2w, dtype=np.float64)
+    u, v = _pixel_grid(H, W)
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    d_cam = d_cam.reshape(-1, 3)
+    d_cam /= np.linalg.norm(d_cam, axis=-1, keepdims=True)
+    dirs = d_cam @ c2w[:3, :3].T
+    origins = np.broadcast_to(c2w[:3, 3], dirs.shape)
+    return (origins.astype(np.float32), dirs.astype(np.float32), d_cam[:, 2].astype(np.float32))
+
+
+def pixel_rays_torch(K, c2w, H: int, W: int, *, device=None, dtype=None):
+    """Torch twin of :func:`pixel_rays`: same outputs as tensors, built on ``device``.
+
+    ``K`` and ``c2w`` may be numpy arrays or tensors; ``c2w`` may be batched ``[B, 4, 4]`` (outputs
+    then gain a leading ``B``).  Gradients flow into ``c2w`` when it is a tensor requiring grad.
+
+    Returns:
+        origins [..., H*W, 3], dirs [..., H*W, 3] (unit), dz [H*W]  (dz does not depend on the pose).
+    """
+    import torch
+
+    dtype = dtype or torch.float32
+    K = torch.as_tensor(K, dtype=dtype, device=device)
+    c2w = torch.as_tensor(c2w, dtype=dtype, device=device)
+    device = c2w.device
+    v, u = torch.meshgrid(torch.arange(H, dtype=dtype, device=device) + 0.5,
+                          torch.arange(W, dtype=dtype, device=device) + 0.5, indexing="ij")
+    d_cam = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)
+    d_cam = d_cam.reshape(-1, 3)
+    d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
+    R, t = c2w[..., :3, :3], c2w[..., :3, 3]
+    dirs = d_cam @ R.transpose(-1, -2)
+    origins = t.unsqueeze(-2).expand_as(dirs)
+    return origins, dirs, d_cam[:, 2]
+
+
+def transform_points(T, points) -> np.ndarray:
+    """Apply a 4x4 rigid transform to points ``[..., 3]`` (float64 math, input dtype kept if float)."""
+    T = np.asarray(T, dtype=np.float64)
+    p = np.asarray(points)
+    out = p.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    return out.astype(p.dtype) if np.issubdtype(p.dtype, np.floating) else out
+
+
+def backproject(depth, K, c2w=None) -> np.ndarray:
+    """Back-project a z-depth image to 3-D points.
+
+    Args:
+        depth: [H, W] z-depth in metres; ``<= 0`` or non-finite marks invalid pixels.
+        K: [3, 3] intrinsics of the depth image.
+        c2w: [4, 4] camera-to-world pose; ``None`` returns camera-frame points.
+
+    Returns:
+        [H, W, 3] float32 points (world frame, or camera frame if ``c2w`` is None); NaN at invalid
+        pixels.  Uses pixel centres ``(u + 0.5, v + 0.5)``.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"backproject: depth must be [H, W], got shape {depth.shape}")
+    K = np.asarray(K, dtype=np.float64)
+    H, W = depth.shape
+    z = depth.astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    z = np.where(valid, z, np.nan)
+    u, v = _pixel_grid(H, W)
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    if c2w is not None:
+        pts = transform_points(c2w, pts)
+    return pts.astype(np.float32)
+
+
+def project(points, K, c2w=None) -> tuple[np.ndarray, np.ndarray]:
+    """Project 3-D points into a camera.
+
+    Args:
+        points: [..., 3] points (world frame, or camera frame if ``c2w`` is None).
+        K: [3, 3] intrinsics.
+        c2w: [4, 4] camera-to-world pose of the camera to project into, or None.
+
+    Returns:
+        uv: [..., 2] float64 continuous pixel coordinates (pixel index = ``floor(uv)``; centres at
+            ``+0.5``).  Points with ``z <= 0`` get NaN.
+        z:  [...] float64 z-depth in that camera (may be <= 0: behind the camera).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    if c2w is not None:
+        p = transform_points(invert_pose(c2w), p)
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = np.where(z > 0, z, np.nan)
+        uv = np.stack([K[0, 0] * p[..., 0] / zs + K[0, 2], K[1, 1] * p[..., 1] / zs + K[1, 2]], -1)
+    return uv, z
+
+
+def invert_pose(T) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (uses ``R^T``; ``T`` must be rigid), float64."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    out = np.zeros(T.shape, dtype=np.float64)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def scale_intrinsics(K, factor: float) -> np.ndarray:
+    """Intrinsics of an image resized by ``factor`` (0.5 = half size): ``fx, fy, cx, cy`` times factor.
+
+    Exact for the pixel-centre-at-``u+0.5`` convention (a continuous coordinate ``u`` maps to
+    ``u * factor``), e.g. downscaling 640x480 with ``cx = 320`` by 1/2 gives ``cx = 160``.
+    """
+    K = np.array(K, dtype=np.float64)
+    K[:2] *= factor
+    return K
+
+
+# ----------------------------------------------------------------------------------------------
+# rotations
+
+
+def quat_to_rotmat(q) -> np.ndarray:
+    """Rotation matrices from quaternions in TUM order ``(qx, qy, qz, qw)``.
+
+    Args:
+        q: [..., 4]; normalised here (ValueError if a norm is ~0 or non-finite).
+
+    Returns:
+        [..., 3, 3] float64 rotation matrices.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise ValueError(f"quat_to_rotmat: quaternions must be [..., 4], got shape {q.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any(n < 1e-8):
+        raise ValueError("quat_to_rotmat: quaternion has zero or non-finite norm")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    R = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], -1)
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def rotmat_to_quat(R) -> np.ndarray:
+    """Quaternions ``(qx, qy, qz, qw)`` (TUM order, ``qw >= 0``) from rotation matrices [..., 3, 3].
+
+    Uses the numerically stable branch on the largest diagonal term (Shepperd's method).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotmat_to_quat: rotations must be [..., 3, 3], got shape {R.shape}")
+    flat = R.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for i, m in enumerate(flat):
+        tr = m[0, 0] + m[1, 1] + m[2, 2]
+        if tr > 0:
+            s = 2.0 * np.sqrt(tr + 1.0)
+            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+        elif m[1, 1] > m[2, 2]:
+            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        else:
+            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+        q = np.asarray(q)
+        q /= np.linalg.norm(q)
+        out[i] = -q if q[3] < 0 else q
+    return out.reshape(R.shape[:-2] + (4,))
+
+
+def orthonormality_error(R) -> float:
+    """``||R^T R - I||_F`` of a 3x3 matrix (0 for an exact rotation or reflection)."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(np.linalg.norm(R.T @ R - np.eye(3)))
+
+
+def orthonormalize_rotation(R, tol: float = ROTATION_TOL, *, what: str = "rotation") -> np.ndarray:
+    """Nearest exact rotation (SVD, Frobenius sense) to ``R``, if ``R`` is close to one.
+
+    Args:
+        R: [3, 3] near-rotation (e.g. a pose file's upper-left block, orthonormal to ~1e-4).
+        tol: accepted ``||R^T R - I||_F``; beyond it the matrix is refused.
+        what: names the source (file, line) in the error message.
+
+    Returns:
+        [3, 3] float64 rotation with ``det = +1``.
+
+    Raises:
+        ValueError: non-finite entries, ``||R^T R - I||_F > tol`` (scaled, sheared, garbage), or
+            ``det(R) < 0`` (a reflection, e.g. a handedness mix-up).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"{what}: rotation must be 3x3, got shape {R.shape}")
+    if not np.all(np.isfinite(R)):
+        raise ValueError(f"{what}: rotation contains NaN or inf")
+    err = orthonormality_error(R)
+    if err > tol:
+        raise ValueError(f"{what}: not a rotation: ||R^T R - I||_F = {err:.3g} > tolerance {tol:g}")
+    if np.linalg.det(R) <= 0:
+        raise ValueError(f"{what}: not a rotation: det(R) = {np.linalg.det(R):.3g} (a reflection)")
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt
+
+
+def opengl_to_opencv(c2w) -> np.ndarray:
+    """Convert a camera-to-world pose from OpenGL camera axes (x right, y up, z back) to OpenCV
+    (x right, y down, z forward): flip the camera's y and z axes, i.e. negate columns 1 and 2 of
+    the rotation.  Works on [..., 4, 4]; its own inverse (see :func:`opencv_to_opengl`)."""
+    out = np.array(c2w, dtype=np.float64)
+    out[..., :3, 1:3] *= -1.0
+    return out
+
+
+def opencv_to_opengl(c2w) -> np.ndarray:
+    """Inverse of :func:`opengl_to_opencv` (the same column flip)."""
+    return opengl_to_opencv(c2w)
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV camera-to-world pose at ``eye`` looking at ``target``, with world ``up`` pointing up
+    in the image (camera y = down is ``-up`` projected).  Float64 [4, 4]."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))
+    n = np.linalg.norm(x)
+    if n < 1e-9:
+        raise ValueError("look_at: viewing direction is parallel to up")
+    x /= n
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+# ----------------------------------------------------------------------------------------------
+# pose errors (paper Sec. IV)
+
+
+def rotation_error_deg(c2w_est, c2w_gt) -> np.ndarray:
+    """Angle in degrees of ``R_est R_gt^T`` for poses [..., 4, 4] (or rotations [..., 3, 3])."""
+    Re = np.asarray(c2w_est, dtype=np.float64)[..., :3, :3]
+    Rg = np.asarray(c2w_gt, dtype=np.float64)[..., :3, :3]
+    M = Re @ np.swapaxes(Rg, -1, -2)
+    cos = (np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0
+    # atan2 of (sin, cos) stays accurate for tiny angles, where arccos of ~1 loses precision
+    sin = 0.5 * np.linalg.norm(np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                                         M[..., 1, 0] - M[..., 0, 1]], -1), axis=-1)
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def translation_error(c2w_est, c2w_gt) -> np.ndarray:
+    """Distance (metres) between camera centres of camera-to-world poses [..., 4, 4]."""
+    te = np.asarray(c2w_est, dtype=np.float64)[..., :3, 3]
+    tg = np.asarray(c2w_gt, dtype=np.float64)[..., :3, 3]
+    return np.linalg.norm(te - tg, axis=-1)
+
+
+def pose_errors(c2w_est, c2w_gt) -> tuple[np.ndarray, np.ndarray]:
+    """``(rotation error in degrees, translation error in metres)`` for poses [..., 4, 4]."""
+    return rotation_error_deg(c2w_est, c2w_gt), translation_error(c2w_est, c2w_gt)

@@ -1,0 +1,186 @@
+"""Tests for fastunc.geometry: rays, (back-)projection, quaternions, rotations, pose errors."""
+
+import numpy as np
+import pytest
+
+from fastunc import geometry as g
+
+K = np.array([[50.0, 0.0, 16.0], [0.0, 55.0, 12.0], [0.0, 0.0, 1.0]])
+H, W = 24, 32
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    return g.quat_to_rotmat(q / np.linalg.norm(q))
+
+
+def random_pose(rng):
+    T = np.eye(4)
+    T[:3, :3] = random_rotation(rng)
+    T[:3, 3] = rng.normal(size=3)
+    return T
+
+
+def test_pixel_rays_centre_pixel_and_units():
+    c2w = np.eye(4)
+    o, d, dz = g.pixel_rays(K, c2w, H, W)
+    assert o.shape == d.shape == (H * W, 3) and dz.shape == (H * W,)
+    assert o.dtype == d.dtype == dz.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-6)
+    # pixel (v=0, u=0) has centre (0.5, 0.5): direction ((0.5-cx)/fx, (0.5-cy)/fy, 1) normalised
+    e = np.array([(0.5 - 16) / 50, (0.5 - 12) / 55, 1.0])
+    np.testing.assert_allclose(d[0], e / np.linalg.norm(e), atol=1e-6)
+    np.testing.assert_allclose(dz, d[:, 2], atol=1e-7)  # identity pose: world z == camera z
+
+
+def test_rays_hit_backprojected_points():
+    rng = np.random.default_rng(0)
+    c2w = random_pose(rng)
+    depth = rng.uniform(0.5, 4.0, size=(H, W)).astype(np.float32)
+    o, d, dz = g.pixel_rays(K, c2w, H, W)
+    pts = g.backproject(depth, K, c2w).reshape(-1, 3)
+    t = depth.reshape(-1) / dz
+    np.testing.assert_allclose(o + t[:, None] * d, pts, atol=1e-4)
+    # and projecting those points back gives pixel centres and the same depth
+    uv, z = g.project(pts, K, c2w)
+    v, u = np.divmod(np.arange(H * W), W)
+    np.testing.assert_allclose(uv, np.stack([u + 0.5, v + 0.5], -1), atol=1e-3)
+    np.testing.assert_allclose(z, depth.reshape(-1), rtol=1e-5)
+
+
+def test_pixel_rays_torch_matches_numpy():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(1)
+    c2w = random_pose(rng)
+    o, d, dz = g.pixel_rays(K, c2w, H, W)
+    ot, dt, dzt = g.pixel_rays_torch(K, c2w, H, W)
+    np.testing.assert_allclose(ot.numpy(), o, atol=1e-5)
+    np.testing.assert_allclose(dt.numpy(), d, atol=1e-5)
+    np.testing.assert_allclose(dzt.numpy(), dz, atol=1e-6)
+    batched = torch.as_tensor(np.stack([c2w, np.eye(4)]), dtype=torch.float32)
+    ob, db, _ = g.pixel_rays_torch(K, batched, H, W)
+    assert ob.shape == db.shape == (2, H * W, 3)
+    np.testing.assert_allclose(db[0].numpy(), d, atol=1e-5)
+
+
+def test_backproject_invalid_is_nan_and_camera_frame():
+    depth = np.ones((H, W), np.float32)
+    depth[3, 4] = 0.0
+    depth[5, 6] = np.nan
+    pts = g.backproject(depth, K)
+    assert pts.shape == (H, W, 3) and pts.dtype == np.float32
+    assert np.isnan(pts[3, 4]).all() and np.isnan(pts[5, 6]).all()
+    assert np.isfinite(pts[0, 0]).all()
+    np.testing.assert_allclose(pts[..., 2][np.isfinite(pts[..., 2])], 1.0)
+    with pytest.raises(ValueError, match="depth"):
+        g.backproject(np.ones((2, 3, 4)), K)
+
+
+def test_project_behind_camera_is_nan():
+    uv, z = g.project(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 2.0]]), K)
+    assert np.isnan(uv[0]).all() and z[0] == -1.0
+    np.testing.assert_allclose(uv[1], [16.0, 12.0])
+
+
+def test_scale_intrinsics_pixel_centres():
+    # a 640x480 image with cx=320 downscaled by 2 has cx=160: the image centre stays the centre
+    K0 = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    K1 = g.scale_intrinsics(K0, 0.5)
+    np.testing.assert_allclose(K1, [[292.5, 0, 160], [0, 292.5, 120], [0, 0, 1]])
+    # a 2x2 block of fine pixels maps to one coarse pixel whose centre is the block's centre
+    uv_coarse, _ = g.project(np.array([0.3, -0.2, 1.7]), K1)
+    uv_fine, _ = g.project(np.array([0.3, -0.2, 1.7]), K0)
+    np.testing.assert_allclose(uv_coarse * 2, uv_fine)
+
+
+def test_quaternion_round_trip_and_known_values():
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    R = g.quat_to_rotmat(q)
+    np.testing.assert_allclose(np.einsum("nij,nik->njk", R, R), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    np.testing.assert_allclose(g.rotmat_to_quat(R), q, atol=1e-10)
+    # 90 degrees about z in TUM order (qx qy qz qw): x -> y
+    Rz = g.quat_to_rotmat([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+    np.testing.assert_allclose(Rz @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    # 180-degree rotations (trace = -1) take the non-trace branches
+    for axis in np.eye(3):
+        R180 = g.quat_to_rotmat(np.append(axis, 0.0))
+        np.testing.assert_allclose(g.quat_to_rotmat(g.rotmat_to_quat(R180)), R180, atol=1e-12)
+    with pytest.raises(ValueError, match="norm"):
+        g.quat_to_rotmat([0, 0, 0, 0])
+
+
+def test_orthonormalize_rotation_tolerance():
+    rng = np.random.default_rng(3)
+    R = random_rotation(rng)
+    noisy = R + 1e-4 * rng.normal(size=(3, 3))  # like real 7-Scenes poses
+    Rn = g.orthonormalize_rotation(noisy)
+    assert g.orthonormality_error(Rn) < 1e-12 and np.linalg.det(Rn) > 0
+    assert np.abs(Rn - R).max() < 1e-3
+    with pytest.raises(ValueError, match="not a rotation"):
+        g.orthonormalize_rotation(1.1 * R)  # scaled
+    with pytest.raises(ValueError, match="reflection"):
+        g.orthonormalize_rotation(R @ np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(ValueError, match="NaN"):
+        g.orthonormalize_rotation(np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="my.txt:3"):
+        g.orthonormalize_rotation(2 * R, what="my.txt:3")
+
+
+def test_check_pose_and_intrinsics():
+    T = g.check_pose(np.eye(4)[:3])  # 3x4 accepted
+    np.testing.assert_array_equal(T, np.eye(4))
+    bad = np.eye(4)
+    bad[0, 3] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        g.check_pose(bad)
+    bad = np.eye(4)
+    bad[3, 0] = 1
+    with pytest.raises(ValueError, match="last row"):
+        g.check_pose(bad)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        g.check_intrinsics(np.where(np.eye(3) > 0, np.nan, 0))
+    with pytest.raises(ValueError, match="positive"):
+        g.check_intrinsics(np.diag([-1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="3x3"):
+        g.check_intrinsics(np.eye(4))
+
+
+def test_opengl_opencv_is_an_involution_and_flips_axes():
+    rng = np.random.default_rng(4)
+    T = random_pose(rng)
+    np.testing.assert_allclose(g.opencv_to_opengl(g.opengl_to_opencv(T)), T)
+    gl = g.opengl_to_opencv(T)
+    # OpenCV "forward" (+z) is OpenGL "-z"; the camera centre is unchanged
+    np.testing.assert_allclose(gl[:3, 2], -T[:3, 2])
+    np.testing.assert_allclose(gl[:3, 3], T[:3, 3])
+    assert np.linalg.det(gl[:3, :3]) > 0
+
+
+def test_look_at():
+    T = g.look_at([1.0, 2.0, 1.5], [1.0, 5.0, 1.5], up=(0, 0, 1))
+    np.testing.assert_allclose(T[:3, 2], [0, 1, 0], atol=1e-12)  # forward
+    np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-12)  # image down = world down
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="parallel"):
+        g.look_at([0, 0, 0], [0, 0, 1], up=(0, 0, 1))
+
+
+def test_pose_errors():
+    rng = np.random.default_rng(5)
+    T = random_pose(rng)
+    delta = np.eye(4)
+    delta[:3, :3] = g.quat_to_rotmat([np.sin(np.radians(5) / 2), 0, 0, np.cos(np.radians(5) / 2)])
+    est = delta @ T  # rotate by 5 deg about world x (camera centre moves too)
+    est[:3, 3] = T[:3, 3] + [0.03, 0.04, 0.0]
+    r, t = g.pose_errors(est, T)
+    assert r == pytest.approx(5.0, abs=1e-9) and t == pytest.approx(0.05, abs=1e-12)
+    # tiny angles are accurate; batched shapes work
+    delta[:3, :3] = g.quat_to_rotmat([np.sin(np.radians(1e-5) / 2), 0, 0, np.cos(np.radians(1e-5) / 2)])
+    r2 = g.rotation_error_deg(np.stack([delta @ T, T]), np.stack([T, T]))
+    np.testing.assert_allclose(r2, [1e-5, 0.0], atol=1e-9)
+    np.testing.assert_allclose(g.invert_pose(T) @ T, np.eye(4), atol=1e-12)
