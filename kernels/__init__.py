@@ -13,12 +13,13 @@ Taichi is initialised lazily on first kernel use (see :mod:`fastunc.kernels.runt
 
 from .composite import composite, composite_torch
 from .encoding import HashGridConfig, hash_encode, hash_encode_torch
-from .march import OccupancyGrid, march_rays, march_rays_torch
+from .march import OccupancyGrid, PackedSamples, march_rays, march_rays_torch
 from .runtime import init_taichi
 
 __all__ = [
     "HashGridConfig",
     "OccupancyGrid",
+    "PackedSamples",
     "composite",
     "composite_torch",
     "hash_encode",

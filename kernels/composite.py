@@ -1,0 +1,296 @@
+"""Volume compositing of packed samples with color and depth uncertainty (U-NeRF).
+
+Per ray, samples ``i = 1..N`` in front-to-back order::
+
+    alpha_i = 1 - exp(-sigma_i * delta_i)
+    T_i     = prod_{j<i} (1 - alpha_j)            (transmittance before sample i)
+    w_i     = T_i * alpha_i
+    O   = sum w_i                                 opacity
+    C   = sum w_i c_i                             color mean            [3]
+    V_c = sum w_i^2 s_i                           color variance (isotropic over RGB)
+    z   = sum w_i t_i                             depth (distance along the unit ray)
+    V_z = sum w_i (t_i - z)^2                     depth variance
+
+A ray stops at the first sample whose incoming transmittance ``T_i`` is below ``t_thresh``
+(that sample and all later ones contribute nothing); forward and backward stop at the same
+sample because the backward reuses the forward's per-ray sample count.
+
+Backward (hand-written), with ``g_i = dL/dw_i`` taking all ``w`` as independent::
+
+    g_i = <dL/dC, c_i> + 2 w_i s_i dL/dV_c + t_i dL/dz + dL/dO
+          + dL/dV_z * [ (t_i - z)^2 - 2 t_i z (1 - O) ]
+    dL/dsigma_k = delta_k * ( T_{k+1} g_k - sum_{i>k} w_i g_i )
+    dL/dc_i = w_i dL/dC,        dL/ds_i = w_i^2 dL/dV_c
+
+The suffix sum runs in a reverse loop (a "total minus prefix" form cancels badly in fp32).
+
+Why not Taichi autodiff: ``kernel.grad`` gives silently wrong gradients or crashes on CPU for
+loops that carry a local across a dynamic inner loop (taichi issues #8356, #8027) -- exactly
+the shape of this compositing loop -- so the backward kernel is written by hand and proven by
+float64 gradient checks against finite differences and against :func:`composite_torch`.
+
+Differentiable w.r.t. ``sigmas``, ``rgbs`` and ``svars``; ``t`` and ``deltas`` are constants.
+"""
+
+
+import functools  # no `from __future__ import annotations`: Taichi reads real annotations
+
+import torch
+
+from .runtime import check_backend, check_tensor, init_taichi, kernel_device
+
+__all__ = ["composite", "composite_torch"]
+
+DEFAULT_T_THRESH = 1e-4
+
+
+def _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh):
+    check_tensor("sigmas", sigmas, dtype=(torch.float32, torch.float64), ndim=1)
+    dtype, dev = sigmas.dtype, sigmas.device
+    n = sigmas.shape[0]
+    check_tensor("rgbs", rgbs, dtype=dtype, shape=(n, 3), device=dev)
+    check_tensor("svars", svars, dtype=dtype, shape=(n,), device=dev)
+    check_tensor("t", t, dtype=dtype, shape=(n,), device=dev)
+    check_tensor("deltas", deltas, dtype=dtype, shape=(n,), device=dev)
+    check_tensor("packed_info", packed_info, dtype=torch.int32, shape=(None, 2), device=dev)
+    if not (0.0 <= float(t_thresh) < 1.0):
+        raise ValueError(f"t_thresh must be in [0, 1), got {t_thresh}")
+
+
+def composite(
+    sigmas: torch.Tensor,  # [S]
+    rgbs: torch.Tensor,  # [S, 3]
+    svars: torch.Tensor,  # [S]
+    t: torch.Tensor,  # [S]
+    deltas: torch.Tensor,  # [S]
+    packed_info: torch.Tensor,  # [R, 2] int32
+    *,
+    t_thresh: float = DEFAULT_T_THRESH,
+    backend: str = "taichi",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity.
+
+    Args:
+        sigmas: [S] densities (>= 0), float32 or float64.
+        rgbs: [S, 3] per-sample color means.
+        svars: [S] per-sample color variances (>= 0).
+        t: [S] sample distances along the unit ray direction (metres), increasing within a ray.
+        deltas: [S] sample interval lengths.
+        packed_info: [R, 2] int32 ``(start, count)`` of each ray's samples in the packed arrays.
+        t_thresh: early-termination threshold on the transmittance.
+        backend: ``"taichi"`` (hand-written Taichi kernels) or ``"torch"`` (:func:`composite_torch`).
+
+    Returns:
+        color [R, 3], color_var [R], depth [R], depth_var [R], opacity [R].
+
+    Example:
+        >>> info = torch.tensor([[0, 2]], dtype=torch.int32)
+        >>> s = torch.tensor([1.0, 2.0]); t = torch.tensor([1.0, 1.5]); d = torch.full((2,), 0.5)
+        >>> C, Vc, z, Vz, O = composite(s, torch.rand(2, 3), torch.full((2,), 0.01), t, d, info)
+    """
+    check_backend(backend)
+    _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh)
+    if backend == "torch":
+        return composite_torch(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh=t_thresh)
+    init_taichi()
+    check_tensor("sigmas", sigmas, device=kernel_device())
+    return _Composite.apply(sigmas, rgbs, svars, t, deltas, packed_info, float(t_thresh))
+
+
+def composite_torch(
+    sigmas: torch.Tensor,  # [S]
+    rgbs: torch.Tensor,  # [S, 3]
+    svars: torch.Tensor,  # [S]
+    t: torch.Tensor,  # [S]
+    deltas: torch.Tensor,  # [S]
+    packed_info: torch.Tensor,  # [R, 2] int32
+    *,
+    t_thresh: float = DEFAULT_T_THRESH,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pure-PyTorch twin of :func:`composite` (same signature and outputs; autograd backward).
+
+    Works on a padded ``[R, max_count]`` copy of the samples: the transmittance is an exclusive
+    running product of ``exp(-sigma * delta)`` (the kernel's multiply order), early termination
+    uses the same threshold. Used as the test oracle and the ``backend="torch"`` fallback.
+    """
+    _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh)
+    dev, dt = sigmas.device, sigmas.dtype
+    n_rays = packed_info.shape[0]
+    starts = packed_info[:, 0].long()
+    counts = packed_info[:, 1].long()
+    width = int(counts.max()) if n_rays > 0 else 0
+    k = torch.arange(width, device=dev)
+    mask = k[None, :] < counts[:, None]  # [R, N]
+    idx = torch.where(mask, starts[:, None] + k[None, :], torch.zeros_like(mask, dtype=torch.long))
+
+    def pad(x):  # [S, ...] -> [R, N, ...], zeros outside each ray
+        g = x[idx]
+        m = mask.view(mask.shape + (1,) * (g.dim() - 2))
+        return torch.where(m, g, torch.zeros_like(g))
+
+    sig, rgb, sv, tt, dl = pad(sigmas), pad(rgbs), pad(svars), pad(t), pad(deltas)
+    e = torch.exp(-sig * dl)
+    ones = torch.ones((n_rays, 1), dtype=dt, device=dev)
+    trans = torch.cumprod(torch.cat([ones, e[:, :-1]], dim=1), dim=1)  # T_i, exclusive
+    # a ray stops at its first sample with T < t_thresh: T is non-increasing, so a mask suffices
+    alive = mask & (trans >= t_thresh)
+    w = torch.where(alive, trans * (1.0 - e), torch.zeros_like(e))
+    opacity = w.sum(1)
+    color = (w[..., None] * rgb).sum(1)
+    color_var = (w * w * sv).sum(1)
+    depth = (w * tt).sum(1)
+    depth_var = (w * (tt - depth[:, None]) ** 2).sum(1)
+    return color, color_var, depth, depth_var, opacity
+
+
+# --------------------------------------------------------------------------------------------
+# Taichi kernels (built per float type; f64 exists for gradient checks)
+
+
+@functools.lru_cache(maxsize=None)
+def _kernels(dtype: torch.dtype):
+    import taichi as ti
+
+    real = ti.f32 if dtype == torch.float32 else ti.f64
+    arr1 = ti.types.ndarray(dtype=real, ndim=1)
+    arr2 = ti.types.ndarray(dtype=real, ndim=2)
+    iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    iarr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+
+    @ti.kernel
+    def fwd(
+        sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
+        t_thresh: real,
+        color: arr2, color_var: arr1, depth: arr1, depth_var: arr1, opacity: arr1,
+        trans_out: arr1, n_used: iarr1,
+    ):
+        for r in range(packed_info.shape[0]):
+            start = packed_info[r, 0]
+            count = packed_info[r, 1]
+            T = ti.cast(1.0, real)
+            o = ti.cast(0.0, real)
+            cr = ti.cast(0.0, real)
+            cg = ti.cast(0.0, real)
+            cb = ti.cast(0.0, real)
+            vc = ti.cast(0.0, real)
+            z = ti.cast(0.0, real)
+            used = 0
+            for k in range(count):
+                if T < t_thresh:
+                    break
+                i = start + k
+                e = ti.exp(-sigmas[i] * deltas[i])
+                w = T * (1.0 - e)
+                trans_out[i] = T
+                o += w
+                cr += w * rgbs[i, 0]
+                cg += w * rgbs[i, 1]
+                cb += w * rgbs[i, 2]
+                vc += w * w * svars[i]
+                z += w * t[i]
+                T *= e
+                used += 1
+            vz = ti.cast(0.0, real)
+            for k in range(used):  # second pass: centred sum avoids E[t^2] - z^2 cancellation
+                i = start + k
+                w = trans_out[i] * (1.0 - ti.exp(-sigmas[i] * deltas[i]))
+                vz += w * (t[i] - z) * (t[i] - z)
+            color[r, 0] = cr
+            color[r, 1] = cg
+            color[r, 2] = cb
+            color_var[r] = vc
+            depth[r] = z
+            depth_var[r] = vz
+            opacity[r] = o
+            n_used[r] = used
+
+    @ti.kernel
+    def bwd(
+        sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
+        depth: arr1, opacity: arr1, trans_in: arr1, n_used: iarr1,
+        g_color: arr2, g_color_var: arr1, g_depth: arr1, g_depth_var: arr1, g_opacity: arr1,
+        v_sigmas: arr1, v_rgbs: arr2, v_svars: arr1,
+    ):
+        for r in range(packed_info.shape[0]):
+            start = packed_info[r, 0]
+            count = packed_info[r, 1]
+            used = n_used[r]
+            z = depth[r]
+            o = opacity[r]
+            gcr = g_color[r, 0]
+            gcg = g_color[r, 1]
+            gcb = g_color[r, 2]
+            gvc = g_color_var[r]
+            gz = g_depth[r]
+            gvz = g_depth_var[r]
+            go = g_opacity[r]
+            suffix = ti.cast(0.0, real)  # sum_{i>k} w_i g_i
+            for kk in range(used):
+                k = used - 1 - kk
+                i = start + k
+                tau = sigmas[i] * deltas[i]
+                e = ti.exp(-tau)
+                T = trans_in[i]
+                w = T * (1.0 - e)
+                ti_ = t[i]
+                g = (
+                    gcr * rgbs[i, 0] + gcg * rgbs[i, 1] + gcb * rgbs[i, 2]
+                    + 2.0 * w * svars[i] * gvc
+                    + ti_ * gz
+                    + go
+                    + gvz * ((ti_ - z) * (ti_ - z) - 2.0 * ti_ * z * (1.0 - o))
+                )
+                v_sigmas[i] = deltas[i] * (T * e * g - suffix)
+                suffix += w * g
+                v_rgbs[i, 0] = w * gcr
+                v_rgbs[i, 1] = w * gcg
+                v_rgbs[i, 2] = w * gcb
+                v_svars[i] = w * w * gvc
+            for k in range(used, count):  # terminated samples: zero gradient
+                i = start + k
+                v_sigmas[i] = 0.0
+                v_rgbs[i, 0] = 0.0
+                v_rgbs[i, 1] = 0.0
+                v_rgbs[i, 2] = 0.0
+                v_svars[i] = 0.0
+
+    return fwd, bwd
+
+
+class _Composite(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigmas, rgbs, svars, t, deltas, packed_info, t_thresh):
+        fwd, _ = _kernels(sigmas.dtype)
+        n_rays = packed_info.shape[0]
+        kw = dict(dtype=sigmas.dtype, device=sigmas.device)
+        color = torch.zeros((n_rays, 3), **kw)
+        color_var = torch.zeros(n_rays, **kw)
+        depth = torch.zeros(n_rays, **kw)
+        depth_var = torch.zeros(n_rays, **kw)
+        opacity = torch.zeros(n_rays, **kw)
+        trans = torch.zeros_like(sigmas)
+        n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
+        s, c, v = sigmas.detach(), rgbs.detach(), svars.detach()
+        if n_rays > 0:
+            fwd(s, c, v, t, deltas, packed_info, t_thresh,
+                color, color_var, depth, depth_var, opacity, trans, n_used)
+        ctx.save_for_backward(s, c, v, t, deltas, packed_info, depth, opacity, trans, n_used)
+        return color, color_var, depth, depth_var, opacity
+
+    @staticmethod
+    def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity):
+        s, c, v, t, deltas, packed_info, depth, opacity, trans, n_used = ctx.saved_tensors
+        _, bwd = _kernels(s.dtype)
+        g = [
+            torch.zeros_like(ref) if gi is None else gi.contiguous()
+            for gi, ref in zip((g_color, g_color_var, g_depth, g_depth_var, g_opacity),
+                               (depth.new_zeros(depth.shape[0], 3), depth, depth, depth, opacity))
+        ]
+        # fresh gradient buffers every call: samples outside every ray stay zero
+        v_sigmas = torch.zeros_like(s)
+        v_rgbs = torch.zeros_like(c)
+        v_svars = torch.zeros_like(v)
+        if packed_info.shape[0] > 0:
+            bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, n_used, *g,
+                v_sigmas, v_rgbs, v_svars)
+        return v_sigmas, v_rgbs, v_svars, None, None, None, None
