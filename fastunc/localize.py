@@ -1,0 +1,448 @@
+"""Localization with (E-)SCRNet: RANSAC-PnP on the most confident correspondences (paper, Sec. IV).
+
+Per query image the net predicts a scene coordinate per output cell (stride 8); each cell
+centre pixel and its coordinate form a 2D–3D correspondence. With the evidential head every
+correspondence has an epistemic uncertainty ``β / (ν (α − 1))`` (mean over xyz); the modes are
+
+* ``confident``: the ``keep`` fraction with the lowest uncertainty (paper: 60 %),
+* ``uncertain``: the other ``1 − keep`` (the paper's control experiment, Table V),
+* ``all``: every cell (the only mode for the plain SCRNet baseline).
+
+Pose: OpenCV ``solvePnPRansac`` with AP3P minimal hypotheses, then Levenberg–Marquardt
+refinement (``solvePnPRefineLM``) on the inliers, re-scored and refined once more.
+Errors (DESIGN.md): rotation error = angle of ``R_est R_gtᵀ``; translation error = distance of
+camera centres (:func:`fastunc.geometry.pose_errors`).
+
+``fastunc localize SCR_RUN SCENE`` writes to ``--out``::
+
+    poses.txt      estimated camera-to-world poses of the localized frames (poses.txt format)
+    errors.tsv     per frame: errors, inliers, correspondences, times
+    report.md/.json  the summary (median/mean errors, accuracy at 2/5/10 cm·°, coordinate L1, times)
+    cdf.png        cumulative distribution of translation and rotation errors
+    trajectory.png top-down view of ground-truth and estimated camera centres
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .geometry import invert_pose, pose_errors
+from .poses import atomic_write_text, write_poses
+from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
+
+__all__ = [
+    "LocalizeConfig",
+    "PnPResult",
+    "MODES",
+    "select_correspondences",
+    "ransac_pnp",
+    "summarize_errors",
+    "plot_cdf",
+    "plot_trajectory",
+    "run_localize",
+    "register_cli",
+]
+
+log = logging.getLogger(__name__)
+
+MODES = ("confident", "all", "uncertain")
+#: Accuracy thresholds reported: (cm, degrees).
+THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
+
+
+@dataclass
+class LocalizeConfig:
+    """``fastunc localize``."""
+
+    run: str  # SCR run folder or checkpoint
+    scene: str  # scene folder
+    out: str = ""  # output folder ("" = RUN/localize-SPLIT-MODE)
+    split: str = "test"  # queries
+    every: int = 1  # every K-th query frame
+    keep: float = 0.6  # fraction of correspondences kept in mode "confident"
+    mode: str = "confident"  # confident | all | uncertain
+    reproj_px: float = 5.0  # RANSAC inlier threshold, pixels (of the net's input image)
+    iterations: int = 1000  # max RANSAC iterations
+    confidence: float = 0.999  # RANSAC early-stop confidence
+    min_inliers: int = 10  # fewer inliers: the frame counts as not localized
+    seed: int = 0  # OpenCV RNG seed (set before each query)
+    threads: int = 2
+    plots: bool = True
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
+        if not 0.0 < self.keep <= 1.0:
+            raise ValueError(f"keep: expected a fraction in (0, 1], got {self.keep}")
+        if self.reproj_px <= 0 or self.iterations < 1:
+            raise ValueError(f"reproj_px/iterations must be positive, got {self.reproj_px}/{self.iterations}")
+
+
+@dataclass
+class PnPResult:
+    """RANSAC-PnP outcome. ``c2w`` [4, 4] (identity if not ``ok``), ``inliers`` [N] bool."""
+
+    ok: bool
+    c2w: np.ndarray
+    inliers: np.ndarray
+    seconds: float
+
+
+def select_correspondences(unc_N: np.ndarray | None, keep: float, mode: str) -> np.ndarray:
+    """Indices of the correspondences used by ``mode`` (see module docstring).
+
+    Args:
+        unc_N: [N] uncertainty per correspondence (lower = more confident); ``None`` only for ``all``.
+        keep: fraction for ``confident`` (``uncertain`` takes the complement).
+        mode: ``confident`` | ``all`` | ``uncertain``.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    if mode == "all":
+        return np.arange(len(unc_N)) if unc_N is not None else slice(None)
+    if unc_N is None:
+        raise ValueError(f"mode {mode!r} needs uncertainties: the checkpoint has no evidential head (use mode 'all')")
+    order = np.argsort(unc_N, kind="stable")
+    k = int(math.ceil(keep * len(order)))
+    return order[:k] if mode == "confident" else order[k:]
+
+
+def ransac_pnp(pts2d_N2: np.ndarray, pts3d_N3: np.ndarray, K: np.ndarray, *, reproj_px: float = 5.0,
+               iterations: int = 1000, confidence: float = 0.999, min_inliers: int = 10,
+               seed: int = 0) -> PnPResult:
+    """Camera-to-world pose from 2D–3D correspondences: AP3P RANSAC + LM refinement on inliers.
+
+    Args:
+        pts2d_N2: [N, 2] pixel positions (x, y), pixel centres at ``u + 0.5``.
+        pts3d_N3: [N, 3] world points (m).
+        K: [3, 3] intrinsics of the image the pixels refer to.
+        reproj_px: inlier threshold (pixels).
+        iterations, confidence: RANSAC limits.
+        min_inliers: fewer inliers → ``ok = False``.
+        seed: OpenCV RNG seed.
+
+    Returns:
+        :class:`PnPResult`.
+    """
+    # The pixels and K share one convention (centres at u + 0.5), so they go to OpenCV unchanged.
+    p2 = np.ascontiguousarray(pts2d_N2, np.float64).reshape(-1, 2)
+    Kcv = np.asarray(K, np.float64)
+    p3 = np.ascontiguousarray(pts3d_N3, np.float64).reshape(-1, 3)
+    if len(p2) != len(p3):
+        raise ValueError(f"ransac_pnp: {len(p2)} pixels but {len(p3)} points")
+    none = PnPResult(False, np.eye(4), np.zeros(len(p2), bool), 0.0)
+    finite = np.isfinite(p3).all(1) & np.isfinite(p2).all(1)
+    if finite.sum() < max(4, min_inliers):
+        return none
+    idx = np.flatnonzero(finite)
+    t0 = time.perf_counter()
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(p3[idx], p2[idx], Kcv, None, iterationsCount=int(iterations),
+                                             reprojectionError=float(reproj_px), confidence=float(confidence),
+                                             flags=cv2.SOLVEPNP_AP3P)
+    inliers = np.zeros(len(p2), bool)
+    if not ok or inl is None or len(inl) < min_inliers:
+        none.seconds = time.perf_counter() - t0
+        return none
+    sel = idx[inl.ravel()]
+    for _ in range(2):  # refine on the inliers, re-score, refine again
+        rvec, tvec = cv2.solvePnPRefineLM(p3[sel], p2[sel], Kcv, None, rvec, tvec)
+        proj, _ = cv2.projectPoints(p3[idx], rvec, tvec, Kcv, None)
+        good = np.linalg.norm(proj.reshape(-1, 2) - p2[idx], axis=1) < reproj_px
+        if good.sum() < min_inliers:
+            break
+        sel = idx[good]
+    seconds = time.perf_counter() - t0
+    inliers[sel] = True
+    w2c = np.eye(4)
+    w2c[:3, :3] = cv2.Rodrigues(rvec)[0]
+    w2c[:3, 3] = tvec.ravel()
+    return PnPResult(bool(inliers.sum() >= min_inliers), invert_pose(w2c), inliers, seconds)
+
+
+def summarize_errors(t_err_m: np.ndarray, r_err_deg: np.ndarray) -> dict[str, float]:
+    """Median / mean errors (cm, °) and accuracies (% under 2/5/10 cm and °) of N queries.
+
+    Frames that were not localized carry ``inf`` errors: they count in the median and accuracies
+    (as failures) and are left out of the means (``n_failed`` says how many).
+    """
+    t_cm = np.asarray(t_err_m, np.float64) * 100.0
+    r = np.asarray(r_err_deg, np.float64)
+    ok = np.isfinite(t_cm) & np.isfinite(r)
+    n = len(t_cm)
+    out = {
+        "n_queries": n,
+        "n_failed": int(n - ok.sum()),
+        "median_t_cm": float(np.median(t_cm)) if n else float("nan"),
+        "median_r_deg": float(np.median(r)) if n else float("nan"),
+        "mean_t_cm": float(t_cm[ok].mean()) if ok.any() else float("nan"),
+        "mean_r_deg": float(r[ok].mean()) if ok.any() else float("nan"),
+    }
+    for tc, td in THRESHOLDS:
+        out[f"acc_{tc:g}cm_{td:g}deg"] = float(100.0 * np.mean((t_cm < tc) & (r < td))) if n else float("nan")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# plots (OpenCV only)
+
+_COLORS = [(200, 90, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 230)]  # BGR
+
+
+def _axes(img, box, xlim, ylim, xlabel, ylabel, title, nticks=5):
+    """Draw axes with ticks in ``box = (x0, y0, x1, y1)``; returns a data → pixel mapper."""
+    x0, y0, x1, y1 = box
+    black, grey, font = (0, 0, 0), (225, 225, 225), cv2.FONT_HERSHEY_SIMPLEX
+    for i in range(nticks + 1):
+        fx, fy = x0 + (x1 - x0) * i / nticks, y1 - (y1 - y0) * i / nticks
+        cv2.line(img, (int(fx), y0), (int(fx), y1), grey, 1)
+        cv2.line(img, (x0, int(fy)), (x1, int(fy)), grey, 1)
+        xv = xlim[0] + (xlim[1] - xlim[0]) * i / nticks
+        yv = ylim[0] + (ylim[1] - ylim[0]) * i / nticks
+        cv2.putText(img, f"{xv:.3g}", (int(fx) - 12, y1 + 18), font, 0.4, black, 1, cv2.LINE_AA)
+        cv2.putText(img, f"{yv:.3g}", (x0 - 42, int(fy) + 4), font, 0.4, black, 1, cv2.LINE_AA)
+    cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
+    cv2.putText(img, xlabel, ((x0 + x1) // 2 - 40, y1 + 38), font, 0.45, black, 1, cv2.LINE_AA)
+    cv2.putText(img, ylabel, (x0 - 45, y0 - 10), font, 0.45, black, 1, cv2.LINE_AA)
+    cv2.putText(img, title, (x0 + 5, y0 - 28), font, 0.55, black, 1, cv2.LINE_AA)
+
+    def to_px(x, y):
+        px = x0 + (np.asarray(x, float) - xlim[0]) / (xlim[1] - xlim[0]) * (x1 - x0)
+        py = y1 - (np.asarray(y, float) - ylim[0]) / (ylim[1] - ylim[0]) * (y1 - y0)
+        return np.stack([px, py], -1).round().astype(np.int32)
+
+    return to_px
+
+
+def _legend(img, labels, origin):
+    for i, lab in enumerate(labels):
+        x, y = origin[0], origin[1] + 18 * i
+        cv2.line(img, (x, y), (x + 20, y), _COLORS[i % len(_COLORS)], 2)
+        cv2.putText(img, lab, (x + 26, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def plot_cdf(path: str | Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], *,
+             t_max_cm: float = 20.0, r_max_deg: float = 10.0) -> Path:
+    """CDF of translation (cm) and rotation (°) errors, one curve per label, as a PNG.
+
+    Args:
+        curves: label → ``(t_err_m [N], r_err_deg [N])``; ``inf`` entries (failures) never reach 100 %.
+    """
+    W, H = 980, 430
+    img = np.full((H, W, 3), 255, np.uint8)
+    panels = [((70, 60, 460, 370), t_max_cm, "translation error (cm)", 0, 100.0),
+              ((560, 60, 950, 370), r_max_deg, "rotation error (deg)", 1, 1.0)]
+    for box, xmax, label, which, scale in panels:
+        to_px = _axes(img, box, (0, xmax), (0, 100), label, "% queries", f"CDF of {label.split(' (')[0]}")
+        for ci, (_, errs) in enumerate(curves.items()):
+            e = np.sort(np.asarray(errs[which], np.float64) * scale)
+            if len(e) == 0:
+                continue
+            xs = np.linspace(0, xmax, 400)
+            ys = 100.0 * np.searchsorted(e, xs, side="right") / len(e)
+            cv2.polylines(img, [to_px(xs, ys)], False, _COLORS[ci % len(_COLORS)], 2, cv2.LINE_AA)
+    _legend(img, list(curves), (box[0] - 480, 395))
+    return _imwrite(path, img)
+
+
+def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, ok: np.ndarray) -> Path:
+    """Top-down view (the ground-truth centres' two principal axes) of GT and estimated centres.
+
+    Args:
+        c2w_gt, c2w_est: [N, 4, 4] poses; ok: [N] bool, estimated poses to draw.
+    """
+    gt = np.asarray(c2w_gt)[:, :3, 3]
+    est = np.asarray(c2w_est)[:, :3, 3]
+    mean = gt.mean(0)
+    _, _, vt = np.linalg.svd(gt - mean, full_matrices=False) if len(gt) > 1 else (None, None, np.eye(3))
+    axes = vt[:2]
+    g2, e2 = (gt - mean) @ axes.T, (est - mean) @ axes.T
+    both = np.concatenate([g2, e2[ok]]) if ok.any() else g2
+    lo, hi = both.min(0), both.max(0)
+    span = max(float((hi - lo).max()), 1e-3) * 1.1
+    c = (lo + hi) / 2
+    W, H = 640, 640
+    img = np.full((H, W, 3), 255, np.uint8)
+    to_px = _axes(img, (70, 70, 600, 600), (c[0] - span / 2, c[0] + span / 2), (c[1] - span / 2, c[1] + span / 2),
+                  "principal axis 1 (m)", "axis 2 (m)", "camera centres, top-down")
+    gp, ep = to_px(g2[:, 0], g2[:, 1]), to_px(e2[:, 0], e2[:, 1])
+    for i in np.flatnonzero(ok):
+        cv2.line(img, tuple(gp[i]), tuple(ep[i]), (180, 180, 180), 1, cv2.LINE_AA)
+    cv2.polylines(img, [gp], False, _COLORS[2], 2, cv2.LINE_AA)
+    for i in np.flatnonzero(ok):
+        cv2.circle(img, tuple(ep[i]), 2, _COLORS[1], -1, cv2.LINE_AA)
+    _legend(img, ["ground truth"], (420, 625))
+    cv2.circle(img, (250, 625), 3, _COLORS[1], -1)
+    cv2.putText(img, f"estimated ({int(ok.sum())}/{len(ok)})", (260, 629), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    return _imwrite(path, img)
+
+
+def _imwrite(path: str | Path, img: np.ndarray) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# the stage
+
+
+def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
+    """Localize each frame; returns one record per frame (errors, pose, counts, timings)."""
+    records = []
+    for fr in tqdm(frames, desc=f"localize ({cfg.mode})", unit="query", dynamic_ncols=True):
+        t0 = time.perf_counter()
+        pred = predict_frame(net, fr.rgb, ckpt["center"])
+        t_net = time.perf_counter() - t0
+        coords_N3 = pred["coords"].reshape(-1, 3)
+        pix_N2 = pred["pixels"].reshape(-1, 2)
+        unc_N = pred["epistemic"].mean(-1).ravel() if "epistemic" in pred else None
+        sel = select_correspondences(unc_N, cfg.keep, cfg.mode)
+        res = ransac_pnp(pix_N2[sel], coords_N3[sel], fr.K, reproj_px=cfg.reproj_px, iterations=cfg.iterations,
+                         confidence=cfg.confidence, min_inliers=cfg.min_inliers, seed=cfg.seed)
+        t_total = time.perf_counter() - t0
+        gt = frame_targets(fr, np.zeros(3))
+        h, w = pred["coords"].shape[:2]
+        gt_cells = gt.coords[STRIDE // 2::STRIDE, STRIDE // 2::STRIDE][:h, :w]
+        valid = np.isfinite(gt_cells).all(-1)
+        l1 = float(np.abs(pred["coords"] - gt_cells)[valid].sum(-1).mean()) if valid.any() else float("nan")
+        if res.ok:
+            r_err, t_err = (float(x) for x in pose_errors(res.c2w, fr.c2w))
+        else:
+            r_err, t_err = math.inf, math.inf
+        records.append({
+            "name": fr.name, "ok": res.ok, "t_err_m": t_err, "r_err_deg": r_err,
+            "n_corr": int(len(coords_N3[sel])), "n_inliers": int(res.inliers.sum()),
+            "coord_l1_m": l1, "net_s": t_net, "ransac_s": res.seconds, "total_s": t_total,
+            "c2w_est": res.c2w, "c2w_gt": np.asarray(fr.c2w, np.float64),
+        })
+    return records
+
+
+def run_localize(cfg: LocalizeConfig) -> dict:
+    """Localize the queries of ``cfg.split``; writes the outputs listed in the module docstring.
+
+    Returns:
+        the report dict (also written as ``report.json``).
+    """
+    torch.set_num_threads(cfg.threads)
+    net, ckpt = load_checkpoint(cfg.run)
+    if cfg.mode != "all" and not net.evidential:
+        raise ValueError(f"{cfg.run}: mode {cfg.mode!r} needs the evidential head; this is an L1 SCRNet (use --mode all)")
+    frames = load_frames(cfg.scene, cfg.split, cfg.every, int(ckpt["train_config"]["downscale"]))
+    out = Path(cfg.out) if cfg.out else Path(cfg.run) / f"localize-{cfg.split}-{cfg.mode}"
+    out.mkdir(parents=True, exist_ok=True)
+    recs = localize_frames(net, ckpt, frames, cfg)
+
+    t_err = np.array([r["t_err_m"] for r in recs])
+    r_err = np.array([r["r_err_deg"] for r in recs])
+    ok = np.array([r["ok"] for r in recs])
+    summary = summarize_errors(t_err, r_err)
+    summary.update({
+        "mean_coord_l1_m": float(np.nanmean([r["coord_l1_m"] for r in recs])),
+        "ransac_ms_mean": 1e3 * float(np.mean([r["ransac_s"] for r in recs])),
+        "ransac_ms_median": 1e3 * float(np.median([r["ransac_s"] for r in recs])),
+        "net_ms_mean": 1e3 * float(np.mean([r["net_s"] for r in recs])),
+        "query_ms_mean": 1e3 * float(np.mean([r["total_s"] for r in recs])),
+        "mean_correspondences": float(np.mean([r["n_corr"] for r in recs])),
+        "mean_inliers": float(np.mean([r["n_inliers"] for r in recs])),
+    })
+    report = {"config": asdict(cfg), "checkpoint_step": int(ckpt["step"]),
+              "loss": ckpt["train_config"]["loss"], "summary": summary,
+              "frames": [{k: v for k, v in r.items() if not k.startswith("c2w")} for r in recs]}
+    if ok.any():
+        write_poses(out / "poses.txt", np.stack([r["c2w_est"] for r in recs if r["ok"]]),
+                    names=[r["name"] for r in recs if r["ok"]])
+    rows = ["name\tok\tt_err_cm\tr_err_deg\tn_corr\tn_inliers\tcoord_l1_m\tnet_ms\transac_ms"]
+    rows += [f"{r['name']}\t{int(r['ok'])}\t{100 * r['t_err_m']:.3f}\t{r['r_err_deg']:.4f}\t{r['n_corr']}\t"
+             f"{r['n_inliers']}\t{r['coord_l1_m']:.4f}\t{1e3 * r['net_s']:.1f}\t{1e3 * r['ransac_s']:.1f}"
+             for r in recs]
+    atomic_write_text(out / "errors.tsv", "\n".join(rows) + "\n")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    atomic_write_text(out / "report.md", _report_md(cfg, report))
+    if cfg.plots:
+        plot_cdf(out / "cdf.png", {f"{report['loss']}, {cfg.mode}": (t_err, r_err)})
+        plot_trajectory(out / "trajectory.png", np.stack([r["c2w_gt"] for r in recs]),
+                        np.stack([r["c2w_est"] for r in recs]), ok)
+    log.info("localize %s: median %.1f cm / %.2f°, %.1f %% under 5 cm/5°, RANSAC %.1f ms → %s", cfg.mode,
+             summary["median_t_cm"], summary["median_r_deg"], summary["acc_5cm_5deg"], summary["ransac_ms_mean"], out)
+    return report
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _report_md(cfg: LocalizeConfig, report: dict) -> str:
+    s = report["summary"]
+    lines = [
+        f"# Localization report: {Path(cfg.scene).name}, split `{cfg.split}`",
+        "",
+        f"- checkpoint: `{cfg.run}` ({report['loss']} loss, step {report['checkpoint_step']})",
+        f"- mode: **{cfg.mode}**" + (f" (keep {cfg.keep:.0%})" if cfg.mode != "all" else ""),
+        f"- RANSAC: AP3P + LM refinement, threshold {cfg.reproj_px:g} px, ≤ {cfg.iterations} iterations",
+        f"- queries: {s['n_queries']} ({s['n_failed']} not localized)",
+        "",
+        "| metric | value |",
+        "| --- | --- |",
+        f"| median translation / rotation error | {s['median_t_cm']:.2f} cm, {s['median_r_deg']:.2f}° |",
+        f"| mean translation / rotation error | {s['mean_t_cm']:.2f} cm, {s['mean_r_deg']:.2f}° |",
+    ]
+    for tc, td in THRESHOLDS:
+        lines.append(f"| queries under {tc:g} cm, {td:g}° | {s[f'acc_{tc:g}cm_{td:g}deg']:.1f} % |")
+    lines += [
+        f"| mean scene-coordinate L1 distance | {s['mean_coord_l1_m']:.3f} m |",
+        f"| correspondences / inliers per query | {s['mean_correspondences']:.0f} / {s['mean_inliers']:.0f} |",
+        f"| RANSAC time per query (mean, median) | {s['ransac_ms_mean']:.1f} ms, {s['ransac_ms_median']:.1f} ms |",
+        f"| net forward per query | {s['net_ms_mean']:.1f} ms |",
+        f"| total localization time per query | {s['query_ms_mean']:.1f} ms |",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _localize_cmd(args: argparse.Namespace) -> int:
+    run_localize(LocalizeConfig(run=args.run, scene=args.scene, out=args.out or "", split=args.split,
+                                every=args.every, keep=args.keep, mode=args.mode, reproj_px=args.reproj_px,
+                                iterations=args.iterations, seed=args.seed, threads=args.threads,
+                                plots=not args.no_plots))
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    """``fastunc localize SCR_RUN SCENE``."""
+    d = LocalizeConfig(run="", scene="")
+    p = subparsers.add_parser("localize", help="RANSAC-PnP localization of query frames with an SCR run")
+    p.add_argument("run", metavar="SCR_RUN", help="SCR run folder or checkpoint")
+    p.add_argument("scene", metavar="SCENE", help="scene folder")
+    p.add_argument("--split", default=d.split)
+    p.add_argument("--every", type=int, default=d.every)
+    p.add_argument("--keep", type=float, default=d.keep, help="fraction kept in mode confident (default %(default)s)")
+    p.add_argument("--mode", choices=MODES, default=d.mode)
+    p.add_argument("--reproj-px", type=float, default=d.reproj_px, help="RANSAC inlier threshold (px)")
+    p.add_argument("--iterations", type=int, default=d.iterations)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--out", help="output folder (default SCR_RUN/localize-SPLIT-MODE)")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=_localize_cmd)

@@ -1,0 +1,604 @@
+"""Training and prediction for (E-)SCRNet (paper, Sec. III-B): ``fastunc scr train|predict``.
+
+Targets are scene coordinates back-projected from depth and pose (:func:`fastunc.geometry.backproject`),
+sampled at the output cells' pixels (stride 8) and expressed relative to the scene centre (m).
+Real frames weigh 1; rendered views (``--extra RENDER_DIR``, the render stage's output) are
+masked where the U-NeRF colour/depth variance is over a threshold and otherwise weighted by
+``κ = exp(−2 (σ²_c + σ²_z))``.
+
+Run folder (self-describing)::
+
+    RUN/checkpoint.pt   net weights + net config + train config + scene centre + optimiser + RNG
+    RUN/config.json     the train config (human-readable copy)
+    RUN/history.jsonl   one line per logged step (step, loss, median coordinate error, lr, time)
+
+Checkpoints are written atomically (tmp file, then ``os.replace``); ``--resume`` continues a run,
+``--init CKPT`` finetunes from another run's weights (keeping its scene centre).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .evidential import evidential_loss, kappa_from_variance, l1_loss
+from .geometry import backproject
+from .poses import atomic_write_text
+from .scr_net import NetConfig, SCRNet
+
+__all__ = [
+    "TrainConfig",
+    "PredictConfig",
+    "SCRDataset",
+    "ViewTargets",
+    "frame_targets",
+    "load_render_views",
+    "load_frames",
+    "load_checkpoint",
+    "save_checkpoint",
+    "predict_frame",
+    "run_train",
+    "run_predict",
+    "register_cli",
+]
+
+log = logging.getLogger(__name__)
+
+CKPT_FORMAT = "fastunc.scr"
+CKPT_VERSION = 1
+STRIDE = SCRNet.OUTPUT_STRIDE
+
+
+# ----------------------------------------------------------------------------------------------
+# configs
+
+
+@dataclass
+class TrainConfig:
+    """``fastunc scr train``: one field per option."""
+
+    scene: str  # scene folder (anything fastunc.scene.load_scene reads)
+    out: str = "runs/scr"  # run folder
+    split: str = "train"  # split of the scene to train on
+    every: int = 4  # use every K-th frame of the split
+    downscale: int = 2  # image downscale factor (2: 640×480 → 320×240)
+    extra: list[str] = field(default_factory=list)  # render-stage folders of rendered views to add
+    loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
+    lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
+    steps: int = 6000  # optimiser steps (the LR schedule spans them)
+    minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule
+    batch_size: int = 8  # images per step
+    lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
+    weight_decay: float = 0.0  # Adam weight decay
+    width: int = 48  # net width (see NetConfig)
+    head_width: int = 256  # width of the 1×1 layers
+    aug_rotation_deg: float = 10.0  # max in-plane rotation
+    aug_scale: float = 1.2  # scale drawn log-uniformly in [1/s, s]
+    aug_brightness: float = 0.2  # additive brightness offset, fraction of 255
+    aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
+    max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
+    max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
+    min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
+    init: str = ""  # checkpoint to finetune from ("" = train from scratch)
+    resume: bool = False  # continue RUN/checkpoint.pt
+    seed: int = 0  # seeds augmentation, batch order and the net's initialisation
+    threads: int = 2  # torch CPU threads
+    ckpt_every: int = 500  # checkpoint every N steps (and at the end)
+    log_every: int = 50  # history line every N steps
+
+    def __post_init__(self):
+        if self.loss not in ("evidential", "l1"):
+            raise ValueError(f"loss: expected 'evidential' or 'l1', got {self.loss!r}")
+        for name in ("every", "downscale", "steps", "batch_size", "threads", "ckpt_every", "log_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.aug_scale < 1.0:
+            raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
+        self.extra = [str(e) for e in self.extra]
+
+
+@dataclass
+class PredictConfig:
+    """``fastunc scr predict``."""
+
+    run: str  # run folder or checkpoint file
+    scene: str  # scene folder
+    out: str = ""  # output folder ("" = RUN/predict-SPLIT)
+    split: str = "test"  # split to predict
+    every: int = 1  # every K-th frame
+    downscale: int = 0  # 0 = the checkpoint's training downscale
+    previews: bool = True  # write inferno PNG previews of the uncertainties
+    threads: int = 2
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+@dataclass
+class ViewTargets:
+    """One training view, cropped to a multiple of the output stride.
+
+    ``rgb`` [H, W, 3] uint8; ``coords`` [H, W, 3] float32 scene coordinates relative to the scene
+    centre (NaN where invalid); ``weight`` [H, W] float32 κ, 0 where the pixel is ignored.
+    """
+
+    name: str
+    rgb: np.ndarray
+    coords: np.ndarray
+    weight: np.ndarray
+
+
+def _crop_hw(H: int, W: int) -> tuple[int, int]:
+    return H - H % STRIDE, W - W % STRIDE
+
+
+def frame_targets(frame, center: np.ndarray, weight: np.ndarray | None = None) -> ViewTargets:
+    """Full-resolution targets of a frame (``frame.rgb``, ``.depth``, ``.K``, ``.c2w``, ``.name``).
+
+    Args:
+        frame: a :class:`fastunc.scene.Frame` (or anything with those attributes).
+        center: [3] scene centre (world, m) subtracted from the coordinates.
+        weight: [H, W] per-pixel κ (0 = ignore); ``None``: 1 where the depth is valid.
+    """
+    H, W = _crop_hw(*frame.depth.shape)
+    pts = backproject(frame.depth, frame.K, frame.c2w)[:H, :W] - np.asarray(center, np.float32)
+    valid = np.isfinite(pts).all(-1)
+    w = np.ones((H, W), np.float32) if weight is None else np.asarray(weight, np.float32)[:H, :W]
+    w = np.where(valid, w, 0.0).astype(np.float32)
+    return ViewTargets(frame.name, np.ascontiguousarray(frame.rgb[:H, :W]), pts.astype(np.float32), w)
+
+
+def load_frames(scene: str | Path, split: str, every: int, downscale: int):
+    """Frames of a scene split via :func:`fastunc.scene.load_scene` (ValueError naming the scene)."""
+    from .scene import load_scene
+
+    path = Path(scene)
+    if not path.exists():
+        raise FileNotFoundError(f"scene not found: {path}")
+    sc = load_scene(path, downscale=downscale, split=split, every=every)
+    frames = sc.frames_of(split) if split in getattr(sc, "splits", {}) else sc.frames
+    if not frames:
+        raise ValueError(f"{path}: no frames in split {split!r} (every={every})")
+    return frames
+
+
+def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig) -> list[ViewTargets]:
+    """Rendered views of the render stage, with ignore masks and κ weights.
+
+    ``render_dir`` is a frames-layout scene (``frame-XXXXXX.color.png``, ``.depth.png``, ``.pose.txt``,
+    ``camera-intrinsics.txt``) plus per frame ``frame-XXXXXX.unc.npz`` holding float32 ``depth`` [H, W]
+    (m), ``color_var`` [H, W], ``depth_var`` [H, W] (m²) and ``opacity`` [H, W]. The npz depth
+    (exact) replaces the PNG's millimetres. Pixels with ``color_var > max_color_var``,
+    ``depth_var > max_depth_var`` or ``opacity < min_opacity`` are ignored; the others weigh
+    ``κ = exp(−2 (σ²_c + σ²_z))``.
+    """
+    from .scene import load_scene
+
+    root = Path(render_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--extra: render folder not found: {root}")
+    sc = load_scene(root, downscale=cfg.downscale)
+    views = []
+    for fr in sc.frames:
+        unc_path = _find_unc(root, fr.name)
+        unc = _read_unc(unc_path, fr.depth.shape, cfg.downscale)
+        keep = ((unc["color_var"] <= cfg.max_color_var) & (unc["depth_var"] <= cfg.max_depth_var)
+                & (unc["opacity"] >= cfg.min_opacity))
+        kappa = np.where(keep, kappa_from_variance(unc["color_var"], unc["depth_var"]), 0.0)
+        fr.depth = unc["depth"]
+        views.append(frame_targets(fr, center, kappa))
+    if not views:
+        raise ValueError(f"--extra {root}: no rendered frames found")
+    log.info("extra: %d rendered views from %s (%.0f %% of pixels kept)", len(views), root,
+             100.0 * np.mean([(v.weight > 0).mean() for v in views]))
+    return views
+
+
+def _find_unc(root: Path, name: str) -> Path:
+    for p in (root / f"{name}.unc.npz", root / "frames" / f"{name}.unc.npz"):
+        if p.exists():
+            return p
+    raise FileNotFoundError(f"{root}: missing uncertainty file {name}.unc.npz (render-stage output expected)")
+
+
+def _read_unc(path: Path, hw: tuple[int, int], downscale: int) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as z:
+            unc = {k: np.asarray(z[k], np.float32) for k in ("depth", "color_var", "depth_var", "opacity")}
+    except KeyError as e:
+        raise ValueError(f"{path}: missing array {e} (need depth, color_var, depth_var, opacity)") from None
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
+        raise ValueError(f"{path}: cannot read uncertainty npz ({e})") from None
+    for k, a in unc.items():
+        if a.shape != tuple(hw):
+            if downscale > 1 and a.shape == (hw[0] * downscale, hw[1] * downscale):
+                interp = cv2.INTER_NEAREST if k == "depth" else cv2.INTER_AREA
+                unc[k] = cv2.resize(a, (hw[1], hw[0]), interpolation=interp)
+            else:
+                raise ValueError(f"{path}: array {k!r} has shape {a.shape}, expected {tuple(hw)}")
+    return unc
+
+
+def scene_center(views: list[ViewTargets]) -> np.ndarray:
+    """Midpoint of the 1st and 99th percentile of the views' (absolute) target points, [3]."""
+    pts = np.concatenate([v.coords[::4, ::4][v.weight[::4, ::4] > 0] for v in views])
+    if len(pts) == 0:
+        raise ValueError("no valid depth in the training frames")
+    lo, hi = np.percentile(pts, [1.0, 99.0], axis=0)
+    return ((lo + hi) / 2).astype(np.float64)
+
+
+class SCRDataset:
+    """Training samples ``(image, target coords, mask, weight)`` on the output grid, augmented.
+
+    Augmentation (seeded by the generator passed to :meth:`sample`): in-plane rotation and scale
+    about the image centre (the image is warped, the targets are looked up at the *source* pixel of
+    each output cell, so they stay exact), brightness and contrast.
+
+    ``sample`` returns ``image_B3HW`` float32 (0..255), ``coords_B3hw`` float32, ``mask_Bhw`` bool,
+    ``weight_Bhw`` float32, where ``h, w = H/8, W/8``.
+    """
+
+    def __init__(self, views: list[ViewTargets], cfg: TrainConfig):
+        if not views:
+            raise ValueError("SCRDataset: no views")
+        self.views = views
+        self.cfg = cfg
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def item(self, idx: int, rng: np.random.Generator | None) -> tuple[np.ndarray, ...]:
+        """One sample (augmented if ``rng`` is given): image [3,H,W], coords [3,h,w], mask, weight [h,w]."""
+        v = self.views[idx]
+        H, W = v.weight.shape
+        h, w = H // STRIDE, W // STRIDE
+        img = v.rgb
+        # output cell centres in (column, row) pixel-index coordinates
+        ys, xs = np.meshgrid(np.arange(h) * STRIDE + STRIDE // 2, np.arange(w) * STRIDE + STRIDE // 2, indexing="ij")
+        if rng is not None:
+            c = self.cfg
+            angle = rng.uniform(-c.aug_rotation_deg, c.aug_rotation_deg)
+            scale = math.exp(rng.uniform(-math.log(c.aug_scale), math.log(c.aug_scale)))
+            M = cv2.getRotationMatrix2D(((W - 1) / 2.0, (H - 1) / 2.0), angle, scale)
+            img = cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            Minv = cv2.invertAffineTransform(M)
+            src_x = Minv[0, 0] * xs + Minv[0, 1] * ys + Minv[0, 2]
+            src_y = Minv[1, 0] * xs + Minv[1, 1] * ys + Minv[1, 2]
+            xs, ys = np.rint(src_x).astype(np.int64), np.rint(src_y).astype(np.int64)
+            contrast = rng.uniform(1 - c.aug_contrast, 1 + c.aug_contrast)
+            bright = rng.uniform(-c.aug_brightness, c.aug_brightness) * 255.0
+            imgf = img.astype(np.float32)
+            mean = imgf.mean()
+            imgf = np.clip((imgf - mean) * contrast + mean + bright, 0, 255)
+        else:
+            imgf = img.astype(np.float32)
+        inside = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+        xs_c, ys_c = np.clip(xs, 0, W - 1), np.clip(ys, 0, H - 1)
+        weight = np.where(inside, v.weight[ys_c, xs_c], 0.0).astype(np.float32)
+        coords = v.coords[ys_c, xs_c]
+        mask = weight > 0
+        coords = np.where(mask[..., None], coords, 0.0).astype(np.float32)
+        return imgf.transpose(2, 0, 1), coords.transpose(2, 0, 1), mask, weight
+
+    def sample(self, indices, rng: np.random.Generator | None) -> dict[str, torch.Tensor]:
+        """A batch (see class docstring); ``rng=None`` disables augmentation."""
+        items = [self.item(int(i), rng) for i in indices]
+        img, coords, mask, weight = (np.stack(x) for x in zip(*items))
+        return {
+            "image_B3HW": torch.from_numpy(img).contiguous(memory_format=torch.channels_last),
+            "coords_B3hw": torch.from_numpy(coords),
+            "mask_Bhw": torch.from_numpy(mask),
+            "weight_Bhw": torch.from_numpy(weight),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> None:
+    """Atomic ``torch.save`` (tmp file in the same folder, then ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def _ckpt_path(run: str | Path) -> Path:
+    p = Path(run)
+    return p / "checkpoint.pt" if p.is_dir() else p
+
+
+def load_checkpoint(run: str | Path) -> tuple[SCRNet, dict]:
+    """Rebuild the net of a run folder or checkpoint file from its own contents.
+
+    Returns:
+        ``(net, ckpt)`` with the net in eval mode; ``ckpt`` holds ``center`` [3], ``train_config``,
+        ``net_config``, ``step`` and the optimiser state.
+
+    Raises:
+        FileNotFoundError / ValueError naming the file when it is missing, unreadable or not a
+        fastunc SCR checkpoint.
+    """
+    path = _ckpt_path(run)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise ValueError(f"{path}: not a fastunc SCR checkpoint (format tag missing)")
+    if ckpt.get("version") != CKPT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {ckpt.get('version')}, this fastunc reads {CKPT_VERSION}")
+    try:
+        net = SCRNet(NetConfig(**ckpt["net_config"]))
+        net.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"{path}: checkpoint does not match the SCRNet architecture ({e})") from None
+    net.eval()
+    return net, ckpt
+
+
+# ----------------------------------------------------------------------------------------------
+# training
+
+
+def _lr_factor(progress: float) -> float:
+    """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
+    if progress < 0.05:
+        return 0.1 + 0.9 * progress / 0.05
+    p = min(1.0, (progress - 0.05) / 0.95)
+    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+def _loss_and_error(net: SCRNet, batch: dict, lam: float) -> tuple[torch.Tensor, float]:
+    raw = net(batch["image_B3HW"])
+    mask, weight, target = batch["mask_Bhw"], batch["weight_Bhw"], batch["coords_B3hw"]
+    if net.evidential:
+        loss = evidential_loss(raw, target, mask, weight, lam=lam)
+    else:
+        loss = l1_loss(raw, target, mask, weight)
+    with torch.no_grad():
+        err = (raw[:, :3] - target).norm(dim=1)[mask]
+        med = float(err.median()) if err.numel() else float("nan")
+    return loss, med
+
+
+def run_train(cfg: TrainConfig) -> Path:
+    """Train (or resume / finetune) an (E-)SCRNet; returns the run folder.
+
+    Phases are timed and logged. The net, optimiser, step and the augmentation RNG are
+    checkpointed every ``cfg.ckpt_every`` steps and at the end.
+    """
+    t0 = time.perf_counter()
+    torch.set_num_threads(cfg.threads)
+    run = Path(cfg.out)
+    ckpt_file = run / "checkpoint.pt"
+    resume_ckpt = None
+    if cfg.resume:
+        if not ckpt_file.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint in {run}")
+        _, resume_ckpt = load_checkpoint(ckpt_file)
+    init_net, init_ckpt = (None, None)
+    if cfg.init and resume_ckpt is None:
+        init_net, init_ckpt = load_checkpoint(cfg.init)
+
+    frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
+    src = resume_ckpt or init_ckpt
+    views = [frame_targets(f, np.zeros(3)) for f in frames]
+    center = np.asarray(src["center"], np.float64) if src else scene_center(views)
+    for v in views:
+        v.coords -= center.astype(np.float32)
+    for d in cfg.extra:
+        views += load_render_views(d, center, cfg)
+    t_data = time.perf_counter() - t0
+    log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
+             t_data, np.round(center, 3).tolist())
+
+    torch.manual_seed(cfg.seed)
+    head = "evidential" if cfg.loss == "evidential" else "l1"
+    if init_net is not None:
+        if init_net.cfg.head != head:
+            raise ValueError(f"--init {cfg.init}: checkpoint head {init_net.cfg.head!r} != --loss {cfg.loss!r}")
+        net = init_net
+    else:
+        net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width))
+    net = net.to(memory_format=torch.channels_last).train()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    step, elapsed0 = 0, 0.0
+    if resume_ckpt is not None:
+        net.load_state_dict(resume_ckpt["state_dict"])
+        opt.load_state_dict(resume_ckpt["optimizer"])
+        rng.bit_generator.state = resume_ckpt["rng_state"]
+        step, elapsed0 = int(resume_ckpt["step"]), float(resume_ckpt.get("train_seconds", 0.0))
+        log.info("resume: %s at step %d", ckpt_file, step)
+
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run / "config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+    ds = SCRDataset(views, cfg)
+    budget = cfg.minutes * 60.0
+
+    def save(final: bool) -> None:
+        save_checkpoint(ckpt_file, {
+            "format": CKPT_FORMAT, "version": CKPT_VERSION, "net_config": net.config_dict(),
+            "train_config": asdict(cfg), "center": center.tolist(), "step": step,
+            "train_seconds": elapsed0 + time.perf_counter() - t_start, "final": final,
+            "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
+            "n_views": len(views), "n_real": len(frames),
+        })
+
+    t_start = time.perf_counter()
+    order = np.empty(0, np.int64)
+    hist = open(run / "history.jsonl", "a")
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"scr train ({cfg.loss})", unit="step", dynamic_ncols=True)
+    try:
+        while step < cfg.steps:
+            elapsed = elapsed0 + time.perf_counter() - t_start
+            if budget > 0 and elapsed >= budget:
+                log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
+                break
+            progress = max(step / cfg.steps, elapsed / budget if budget > 0 else 0.0)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * _lr_factor(progress)
+            if len(order) < cfg.batch_size:
+                order = np.concatenate([order, rng.permutation(len(ds))])
+            idx, order = order[: cfg.batch_size], order[cfg.batch_size:]
+            loss, med = _loss_and_error(net, ds.sample(idx, rng), cfg.lam)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at step {step}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == 1:
+                bar.set_postfix(loss=f"{loss.item():.3f}", med_err=f"{med:.3f}m")
+                hist.write(json.dumps({"step": step, "loss": loss.item(), "median_coord_err_m": med,
+                                       "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 2)}) + "\n")
+                hist.flush()
+            if step % cfg.ckpt_every == 0:
+                save(final=False)
+    finally:
+        bar.close()
+        hist.close()
+    save(final=step >= cfg.steps)
+    t_train = time.perf_counter() - t_start
+    log.info("train: %d steps in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, t_train,
+             t_train / max(1, step), t_data, ckpt_file)
+    return run
+
+
+# ----------------------------------------------------------------------------------------------
+# prediction
+
+
+def predict_frame(net: SCRNet, rgb: np.ndarray, center) -> dict[str, np.ndarray]:
+    """Predict one image: world coordinates and (evidential head) uncertainties on the output grid.
+
+    Args:
+        net: an :class:`SCRNet` in eval mode.
+        rgb: [H, W, 3] uint8 (cropped to a multiple of 8 here, from the top-left so K is unchanged).
+        center: [3] scene centre of the checkpoint.
+
+    Returns:
+        ``coords`` [h, w, 3] float32 world coordinates (m), ``pixels`` [h, w, 2] float64 cell centres
+        (x, y) in input pixels, and for the evidential head ``epistemic`` / ``aleatoric`` [h, w, 3].
+    """
+    H, W = _crop_hw(*rgb.shape[:2])
+    x = torch.from_numpy(np.ascontiguousarray(rgb[:H, :W].transpose(2, 0, 1)))[None].float()
+    out = net.predict(x.contiguous(memory_format=torch.channels_last))
+    res = {k: v[0].permute(1, 2, 0).numpy().astype(np.float32) for k, v in out.items()}
+    res["coords"] = res["coords"] + np.asarray(center, np.float32)
+    res["pixels"] = SCRNet.cell_centers(H // STRIDE, W // STRIDE)
+    return res
+
+
+def uncertainty_preview(unc_hw3: np.ndarray, lo: float, hi: float, scale: int = STRIDE) -> np.ndarray:
+    """Inferno BGR preview of the mean-over-xyz uncertainty on a log scale between ``lo`` and ``hi``."""
+    u = np.log10(np.maximum(unc_hw3.mean(-1), 1e-12))
+    u8 = np.clip((u - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
+    img = cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO)
+    return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+
+def run_predict(cfg: PredictConfig) -> Path:
+    """Write ``<name>.scr.npz`` per frame (coords, epistemic, aleatoric, pixels) and inferno previews."""
+    torch.set_num_threads(cfg.threads)
+    net, ckpt = load_checkpoint(cfg.run)
+    tc = ckpt["train_config"]
+    frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale or int(tc["downscale"]))
+    out = Path(cfg.out) if cfg.out else _ckpt_path(cfg.run).parent / f"predict-{cfg.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    preds = []
+    for fr in tqdm(frames, desc="scr predict", unit="frame", dynamic_ncols=True):
+        res = predict_frame(net, fr.rgb, ckpt["center"])
+        tmp = out / f"{fr.name}.scr.tmp.npz"
+        np.savez_compressed(tmp, **res)
+        os.replace(tmp, out / f"{fr.name}.scr.npz")
+        preds.append((fr.name, res))
+    if cfg.previews and net.evidential:
+        for key in ("epistemic", "aleatoric"):
+            logs = np.log10(np.maximum(np.concatenate([r[key].mean(-1).ravel() for _, r in preds]), 1e-12))
+            lo, hi = np.percentile(logs, [1, 99])
+            for name, r in preds:
+                cv2.imwrite(str(out / f"{name}.{key}.png"), uncertainty_preview(r[key], lo, hi))
+    log.info("predict: %d frames → %s", len(preds), out)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+
+def _train_cmd(args: argparse.Namespace) -> int:
+    cfg = TrainConfig(
+        scene=args.scene, out=args.out, split=args.split, every=args.every, downscale=args.downscale,
+        extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps, minutes=args.minutes,
+        batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
+        resume=args.resume, seed=args.seed, threads=args.threads,
+        max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
+    )
+    run_train(cfg)
+    return 0
+
+
+def _predict_cmd(args: argparse.Namespace) -> int:
+    run_predict(PredictConfig(run=args.run, scene=args.scene, out=args.out or "", split=args.split,
+                              every=args.every, threads=args.threads))
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    """``fastunc scr train|predict``."""
+    d = TrainConfig(scene="")
+    scr = subparsers.add_parser("scr", help="scene coordinate regression (E-SCRNet): train, predict")
+    sub = scr.add_subparsers(dest="scr_command", metavar="SUBCOMMAND", required=True)
+
+    t = sub.add_parser("train", help="train E-SCRNet (or the L1 SCRNet baseline) on a scene")
+    t.add_argument("scene", help="scene folder")
+    t.add_argument("--out", default=d.out, help="run folder (default %(default)s)")
+    t.add_argument("--split", default=d.split)
+    t.add_argument("--every", type=int, default=d.every, help="every K-th frame (default %(default)s)")
+    t.add_argument("--downscale", type=int, default=d.downscale, help="image downscale (default %(default)s)")
+    t.add_argument("--extra", action="append", metavar="RENDER_DIR",
+                   help="add rendered views (render-stage folder with .unc.npz); repeatable")
+    t.add_argument("--loss", choices=("evidential", "l1"), default=d.loss)
+    t.add_argument("--lam", type=float, default=d.lam, help="NIG evidence regulariser λ")
+    t.add_argument("--steps", type=int, default=d.steps)
+    t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
+    t.add_argument("--batch-size", type=int, default=d.batch_size)
+    t.add_argument("--lr", type=float, default=d.lr)
+    t.add_argument("--width", type=int, default=d.width)
+    t.add_argument("--init", metavar="CKPT", help="finetune from this run/checkpoint")
+    t.add_argument("--resume", action="store_true", help="continue RUN/checkpoint.pt")
+    t.add_argument("--seed", type=int, default=d.seed)
+    t.add_argument("--threads", type=int, default=d.threads)
+    t.add_argument("--max-color-var", type=float, default=d.max_color_var)
+    t.add_argument("--max-depth-var", type=float, default=d.max_depth_var)
+    t.add_argument("--min-opacity", type=float, default=d.min_opacity)
+    t.set_defaults(func=_train_cmd)
+
+    p = sub.add_parser("predict", help="per-frame coordinate and uncertainty maps (.npz + previews)")
+    p.add_argument("run", help="run folder or checkpoint")
+    p.add_argument("scene", help="scene folder")
+    p.add_argument("--split", default="test")
+    p.add_argument("--every", type=int, default=1)
+    p.add_argument("--out", help="output folder (default RUN/predict-SPLIT)")
+    p.add_argument("--threads", type=int, default=2)
+    p.set_defaults(func=_predict_cmd)
