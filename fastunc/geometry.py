@@ -164,7 +164,8 @@ def transform_points(T, points) -> np.ndarray:
     """Apply a 4x4 rigid transform to points ``[..., 3]`` (float64 math, input dtype kept if float)."""
     T = np.asarray(T, dtype=np.float64)
     p = np.asarray(points)
-    out = p.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    # einsum, not matmul: a [N,3]x[3,3] product gains nothing from (contended) BLAS threads
+    out = np.einsum("ij,...j->...i", T[:3, :3], p.astype(np.float64)) + T[:3, 3]
     return out.astype(p.dtype) if np.issubdtype(p.dtype, np.floating) else out
 
 
