@@ -37,7 +37,7 @@ import functools  # no `from __future__ import annotations`: Taichi reads real a
 
 import torch
 
-from .runtime import check_backend, check_tensor, init_taichi, kernel_device
+from .runtime import check_backend, check_packed_info, check_tensor, init_taichi, kernel_device
 
 __all__ = ["composite", "composite_torch"]
 
@@ -53,6 +53,7 @@ def _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh):
     check_tensor("t", t, dtype=dtype, shape=(n,), device=dev)
     check_tensor("deltas", deltas, dtype=dtype, shape=(n,), device=dev)
     check_tensor("packed_info", packed_info, dtype=torch.int32, shape=(None, 2), device=dev)
+    check_packed_info(packed_info, n)
     if not (0.0 <= float(t_thresh) < 1.0):
         raise ValueError(f"t_thresh must be in [0, 1), got {t_thresh}")
 

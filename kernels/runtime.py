@@ -123,3 +123,12 @@ def check_backend(backend: str) -> str:
     if backend not in ("taichi", "torch"):
         raise ValueError(f"backend must be 'taichi' or 'torch', got {backend!r}")
     return backend
+
+
+def check_packed_info(packed_info: torch.Tensor, n_samples: int) -> None:
+    """Raise ``ValueError`` unless every ray's ``(start, count)`` lies inside ``[0, n_samples]``."""
+    if packed_info.shape[0] == 0:
+        return
+    start, count = packed_info[:, 0].long(), packed_info[:, 1].long()
+    if bool((start < 0).any() or (count < 0).any() or ((start + count) > n_samples).any()):
+        raise ValueError(f"packed_info has (start, count) pairs outside the {n_samples} packed samples")

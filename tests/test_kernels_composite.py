@@ -1,0 +1,157 @@
+"""Compositing kernel: finite differences (float64), the PyTorch twin, edge cases, bad input."""
+
+import math
+
+import pytest
+import torch
+
+from fastunc.kernels import composite, composite_torch
+
+# Relative error = max |kernel - twin| / max |twin|, per output and per gradient.
+RTOL_F32 = 1e-4
+RTOL_F64 = 1e-9
+
+
+def make_batch(counts, dtype, seed, terminate_ray=None):
+    """Random packed batch; ``terminate_ray``: index of a ray given huge densities early on."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.tensor(counts, dtype=torch.int32)
+    starts = torch.cumsum(counts, 0, dtype=torch.int32) - counts
+    info = torch.stack([starts, counts], 1).contiguous()
+    n = int(counts.sum())
+    sig = torch.rand(n, generator=g, dtype=dtype) * 4.0
+    rgb = torch.rand(n, 3, generator=g, dtype=dtype)
+    sv = torch.rand(n, generator=g, dtype=dtype) * 0.05 + 1e-3
+    t = torch.cat([torch.sort(torch.rand(int(c), generator=g, dtype=dtype) * 4.0 + 0.5)[0] for c in counts]) \
+        if n else torch.zeros(0, dtype=dtype)
+    dl = torch.rand(n, generator=g, dtype=dtype) * 0.2 + 0.01
+    if terminate_ray is not None:
+        s, c = int(starts[terminate_ray]), int(counts[terminate_ray])
+        assert c >= 4
+        sig[s + 1 : s + 3] = 60.0  # tau = 60 * delta >= 0.6 ... plus delta forced below
+        dl[s + 1 : s + 3] = 0.5  # T after two such samples: exp(-60) << threshold
+    return sig, rgb, sv, t, dl, info
+
+
+def rel_err(a, b):
+    scale = b.abs().max().item()
+    return (a - b).abs().max().item() / max(scale, 1e-30)
+
+
+def test_three_samples_by_hand():
+    # sigma*delta = [ln 2, ln 2, ln 4] -> alpha = [1/2, 1/2, 3/4]; T = [1, 1/2, 1/4]
+    # w = [1/2, 1/4, 3/16]; O = 15/16
+    d = torch.ones(3, dtype=torch.float64)
+    sig = torch.tensor([math.log(2), math.log(2), math.log(4)], dtype=torch.float64)
+    rgb = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], dtype=torch.float64)
+    sv = torch.tensor([0.1, 0.2, 0.4], dtype=torch.float64)
+    t = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    info = torch.tensor([[0, 3]], dtype=torch.int32)
+    for backend in ("taichi", "torch"):
+        C, Vc, z, Vz, O = composite(sig, rgb, sv, t, d, info, backend=backend)
+        w = torch.tensor([1 / 2, 1 / 4, 3 / 16], dtype=torch.float64)
+        assert torch.allclose(O, torch.tensor([15 / 16], dtype=torch.float64))
+        assert torch.allclose(C[0], w)  # one-hot colors pick each weight
+        assert torch.allclose(Vc, (w * w * sv).sum().reshape(1))  # 0.025 + 0.0125 + 0.0140625
+        zz = 1 / 2 + 2 / 4 + 9 / 16
+        assert torch.allclose(z, torch.tensor([zz], dtype=torch.float64))
+        assert torch.allclose(Vz, (w * (t - zz) ** 2).sum().reshape(1))
+
+
+def test_gradcheck_finite_differences_float64():
+    # rays with 0, 1, a few and >= 64 samples, one terminating early, in one packed batch
+    sig, rgb, sv, t, dl, info = make_batch([0, 1, 3, 70, 0, 8, 2], torch.float64, seed=1, terminate_ray=5)
+    inputs = [x.clone().requires_grad_() for x in (sig, rgb, sv)]
+
+    def f(s, c, v):
+        return composite(s, c, v, t, dl, info, backend="taichi")
+
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-8, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float32, RTOL_F32), (torch.float64, RTOL_F64)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kernel_matches_twin(dtype, rtol, seed):
+    g = torch.Generator().manual_seed(100 + seed)
+    counts = torch.randint(0, 120, (257,), generator=g).tolist()
+    counts[:4] = [0, 1, 64, 200]
+    sig, rgb, sv, t, dl, info = make_batch(counts, dtype, seed=seed, terminate_ray=2)
+    cot = None
+    results = []
+    for fn in (lambda *a: composite(*a, backend="taichi"), composite_torch):
+        xs = [x.clone().requires_grad_() for x in (sig, rgb, sv)]
+        outs = fn(*xs, t, dl, info)
+        if cot is None:
+            cot = [torch.randn(o.shape, generator=g, dtype=dtype) for o in outs]
+        loss = sum((o * c).sum() for o, c in zip(outs, cot))
+        grads = torch.autograd.grad(loss, xs)
+        results.append((outs, grads))
+    (ko, kg), (ro, rg) = results
+    names = ["color", "color_var", "depth", "depth_var", "opacity"]
+    for name, a, b in zip(names, ko, ro):
+        assert rel_err(a, b) < rtol, name
+    for name, a, b in zip(["sigmas", "rgbs", "svars"], kg, rg):
+        assert rel_err(a, b) < rtol, name
+
+
+def test_early_termination_ignores_later_samples():
+    sig, rgb, sv, t, dl, info = make_batch([10], torch.float64, seed=3, terminate_ray=0)
+    for backend in ("taichi", "torch"):
+        xs = [x.clone().requires_grad_() for x in (sig, rgb, sv)]
+        out = composite(*xs, t, dl, info, backend=backend)
+        sum(o.sum() for o in out).backward()
+        # the ray stops at sample 3 (T < 1e-4 after samples 1 and 2): later ones get no gradient
+        assert (xs[0].grad[3:] == 0).all() and (xs[1].grad[3:] == 0).all() and (xs[2].grad[3:] == 0).all()
+        rgb2 = rgb.clone()
+        rgb2[3:] = 123.0  # changing terminated samples changes nothing
+        out2 = composite(sig, rgb2, sv, t, dl, info, backend=backend)
+        for a, b in zip(out, out2):
+            assert torch.equal(a.detach(), b)
+
+
+def test_empty_density_and_empty_batch():
+    sig, rgb, sv, t, dl, info = make_batch([5, 0, 3], torch.float64, seed=4)
+    sig = torch.zeros_like(sig).requires_grad_()
+    C, Vc, z, Vz, O = composite(sig, rgb, sv, t, dl, info)
+    assert torch.equal(O, torch.zeros(3, dtype=torch.float64)) and torch.equal(C, torch.zeros(3, 3, dtype=torch.float64))
+    (C.sum() + O.sum()).backward()
+    assert torch.isfinite(sig.grad).all() and (sig.grad[:5] > 0).all()  # adding density adds opacity
+    e = torch.zeros(0, dtype=torch.float32)
+    outs = composite(e, torch.zeros(0, 3), e, e, e, torch.zeros(0, 2, dtype=torch.int32))
+    assert [o.shape[0] for o in outs] == [0] * 5
+
+
+def test_backward_twice_accumulates_exactly_twice():
+    sig, rgb, sv, t, dl, info = make_batch([6, 70, 1], torch.float32, seed=5)
+    xs = [x.clone().requires_grad_() for x in (sig, rgb, sv)]
+    out = composite(*xs, t, dl, info)
+    loss = sum((o * (i + 1)).sum() for i, o in enumerate(out))
+    loss.backward(retain_graph=True)
+    once = [x.grad.clone() for x in xs]
+    loss.backward()
+    for x, g1 in zip(xs, once):
+        assert torch.equal(x.grad, 2 * g1)
+
+
+def test_bad_input_names_the_argument():
+    sig, rgb, sv, t, dl, info = make_batch([3, 2], torch.float32, seed=6)
+    with pytest.raises(ValueError, match="sigmas"):
+        composite(sig.half(), rgb, sv, t, dl, info)
+    with pytest.raises(ValueError, match="rgbs"):
+        composite(sig, rgb.double(), sv, t, dl, info)  # dtype mismatch
+    with pytest.raises(ValueError, match="svars"):
+        composite(sig, rgb, sv[:-1], t, dl, info)  # shape
+    with pytest.raises(ValueError, match="rgbs"):
+        composite(sig, rgb.t().contiguous().t(), sv, t, dl, info)  # non-contiguous
+    with pytest.raises(ValueError, match="packed_info"):
+        composite(sig, rgb, sv, t, dl, info.long())
+    with pytest.raises(ValueError, match="deltas"):
+        composite(sig, rgb, sv, t, dl.to("meta"), info)  # device
+    with pytest.raises(ValueError, match="backend"):
+        composite(sig, rgb, sv, t, dl, info, backend="cuda")
+    with pytest.raises(ValueError, match="t_thresh"):
+        composite(sig, rgb, sv, t, dl, info, t_thresh=1.5)
+    with pytest.raises(ValueError, match="packed_info"):
+        composite(sig, rgb, sv, t, dl, torch.tensor([[0, 3], [3, 9]], dtype=torch.int32))  # out of range
+    with pytest.raises(ValueError, match="t must"):
+        composite(sig, rgb, sv, [0.0] * 5, dl, info)

@@ -1,0 +1,130 @@
+"""Hash-encoding kernel: finite differences (float64), the PyTorch twin, indexing, bad input."""
+
+import pytest
+import torch
+
+from fastunc.kernels import HashGridConfig, hash_encode, hash_encode_torch
+from fastunc.kernels.encoding import PRIMES
+
+RTOL_F32 = 1e-4
+RTOL_F64 = 1e-9
+
+# resolutions 4, 5, 8, 11, 16, 24: two dense levels ((res+1)^3 <= 2^9) and four hashed ones
+SMALL = HashGridConfig(n_levels=6, n_features=2, log2_table_size=9, base_resolution=4, finest_resolution=24)
+
+
+def rel_err(a, b):
+    return (a - b).abs().max().item() / max(b.abs().max().item(), 1e-30)
+
+
+def points(n, dtype, seed, aabb):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = aabb[:3], aabb[3:]
+    ext = hi - lo
+    x = lo - 0.1 * ext + torch.rand(n, 3, generator=g, dtype=dtype) * 1.2 * ext  # some outside: clamped
+    x[0] = lo  # corners of the box, exactly
+    x[1] = hi
+    return x.contiguous()
+
+
+def test_config_levels():
+    assert SMALL.resolutions == [4, 5, 8, 11, 16, 24]  # floor(4 * 6^(l/5))
+    assert SMALL.level_dense == [True, True, False, False, False, False]
+    assert SMALL.n_params == sum(min(2**9, (r + 1) ** 3) for r in SMALL.resolutions)
+    assert HashGridConfig().out_dim == 32
+    with pytest.raises(ValueError, match="n_levels"):
+        HashGridConfig(n_levels=0)
+
+
+def test_gradcheck_table_float64():
+    aabb = torch.tensor([-1.0, -0.5, 0.0, 1.0, 1.5, 3.0], dtype=torch.float64)
+    x = points(40, torch.float64, 0, aabb)
+    table = torch.randn(SMALL.n_params, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda tb: hash_encode(x, tb, aabb, SMALL), [table], eps=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float32, RTOL_F32), (torch.float64, RTOL_F64)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kernel_matches_twin(dtype, rtol, seed):
+    cfg = HashGridConfig(n_levels=8, n_features=4, log2_table_size=12, base_resolution=8, finest_resolution=256)
+    aabb = torch.tensor([0.5, -2.0, -1.0, 3.5, 1.0, 0.5], dtype=dtype)
+    x = points(5000, dtype, seed, aabb)
+    g = torch.Generator().manual_seed(seed)
+    table0 = torch.randn(cfg.n_params, cfg.n_features, generator=g, dtype=dtype)
+    cot = torch.randn(x.shape[0], cfg.out_dim, generator=g, dtype=dtype)
+    res = []
+    for fn in (hash_encode, hash_encode_torch):
+        table = table0.clone().requires_grad_()
+        out = fn(x, table, aabb, cfg)
+        (grad,) = torch.autograd.grad((out * cot).sum(), table)
+        res.append((out, grad))
+    assert rel_err(res[0][0], res[1][0]) < rtol
+    assert rel_err(res[0][1], res[1][1]) < rtol
+
+
+def test_vertices_read_their_rows():
+    # at a grid vertex the trilinear weights are one-hot: the feature is that vertex's row
+    aabb = torch.tensor([0.0, 0, 0, 1, 1, 1], dtype=torch.float64)
+    table = torch.randn(SMALL.n_params, 2, dtype=torch.float64)
+    ijk = torch.tensor([[1, 2, 3]])
+    for l, (res, size, off, dense) in enumerate(zip(SMALL.resolutions, SMALL.level_sizes,
+                                                    SMALL.level_offsets, SMALL.level_dense)):
+        x = (ijk.double() / res).contiguous()
+        feat = hash_encode(x, table, aabb, SMALL)[0, 2 * l : 2 * l + 2]
+        vx, vy, vz = ijk[0].tolist()
+        if dense:
+            row = vx + vy * (res + 1) + vz * (res + 1) ** 2
+        else:
+            row = ((vx * PRIMES[0]) ^ (vy * PRIMES[1]) ^ (vz * PRIMES[2])) % 2**32 % size
+        assert torch.allclose(feat, table[off + row], atol=1e-12), l
+
+
+def test_outside_points_are_clamped_to_the_box():
+    aabb = torch.tensor([0.0, 0, 0, 1, 1, 1])
+    table = SMALL.init_table(scale=1.0)
+    x = torch.tensor([[1.7, 0.5, -3.0], [1.0, 0.5, 0.0]])
+    out = hash_encode(x, table, aabb, SMALL)
+    assert torch.allclose(out[0], out[1])
+
+
+def test_backward_twice_accumulates_exactly_twice():
+    aabb = torch.tensor([0.0, 0, 0, 1, 1, 1])
+    table = SMALL.init_table(scale=1.0).requires_grad_()
+    x = points(300, torch.float32, 3, aabb)
+    out = hash_encode(x, table, aabb, SMALL)
+    loss = (out * torch.linspace(-1, 1, out.shape[1])).sum()
+    loss.backward(retain_graph=True)
+    once = table.grad.clone()
+    loss.backward()
+    assert torch.equal(table.grad, 2 * once)
+
+
+def test_empty_batch():
+    aabb = torch.tensor([0.0, 0, 0, 1, 1, 1])
+    table = SMALL.init_table().requires_grad_()
+    out = hash_encode(torch.zeros(0, 3), table, aabb, SMALL)
+    assert out.shape == (0, SMALL.out_dim)
+    out.sum().backward()
+    assert torch.equal(table.grad, torch.zeros_like(table))
+
+
+def test_bad_input_names_the_argument():
+    aabb = torch.tensor([0.0, 0, 0, 1, 1, 1])
+    table = SMALL.init_table()
+    x = torch.rand(10, 3)
+    with pytest.raises(ValueError, match="x must have dtype"):
+        hash_encode(x.double(), table, aabb, SMALL)
+    with pytest.raises(ValueError, match="x must have shape"):
+        hash_encode(torch.rand(10, 2), table, aabb, SMALL)
+    with pytest.raises(ValueError, match="x must be contiguous"):
+        hash_encode(torch.rand(3, 10).t(), table, aabb, SMALL)
+    with pytest.raises(ValueError, match="table must have shape"):
+        hash_encode(x, table[:-1], aabb, SMALL)
+    with pytest.raises(ValueError, match="x must be on device"):
+        hash_encode(x.to("meta"), table, aabb, SMALL)
+    with pytest.raises(ValueError, match="aabb"):
+        hash_encode(x, table, torch.tensor([0.0, 0, 0, 1, -1, 1]), SMALL)
+    with pytest.raises(ValueError, match="cfg"):
+        hash_encode(x, table, aabb, {"n_levels": 6})
+    with pytest.raises(ValueError, match="backend"):
+        hash_encode(x, table, aabb, SMALL, backend="numpy")
