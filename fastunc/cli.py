@@ -15,6 +15,7 @@ from . import __version__
 
 # Stage modules that provide ``register_cli(subparsers)``, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
+    "fastunc.demo_scene",
 )
 
 

@@ -129,7 +129,7 @@ def pixel_rays(K, c2w, H: int, W: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     d_cam = d_cam.reshape(-1, 3)
     d_cam /= np.linalg.norm(d_cam, axis=-1, keepdims=True)
-    dirs = d_cam @ c2w[:3, :3].T
+    dirs = np.einsum("ij,nj->ni", c2w[:3, :3], d_cam)  # no BLAS threads for a [N,3]x[3,3] product
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape)
     return (origins.astype(np.float32), dirs.astype(np.float32), d_cam[:, 2].astype(np.float32))
 
