@@ -657,7 +657,7 @@ def _load_frame(src: _Source, downscale: int, register: bool | str) -> Frame | N
 
 
 def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int = 1,
-               register_depth: bool | str = "auto") -> Scene:
+               register_depth: bool | str = "auto", names: list[str] | None = None) -> Scene:
     """Load a posed RGB-D scene, auto-detecting its layout (see the module docstring).
 
     Args:
@@ -666,6 +666,7 @@ def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int
         split: load only this split's frames (e.g. ``"train"``); other images are never read.
         every: keep every k-th frame (of ``split``, or of all frames), starting with the first.
         register_depth: ``"auto"``, ``True`` or ``False`` — 7-Scenes depth->colour registration.
+        names: load exactly these frames, in this order (instead of ``split`` / ``every``).
 
     Returns:
         A :class:`Scene` whose ``splits`` are restricted to the loaded frames (splits left empty
@@ -687,7 +688,14 @@ def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int
     if register_depth is True and layout not in ("frames", "7scenes"):
         raise ValueError(f"{root}: register_depth=True applies to 7-Scenes data only (layout {layout!r})")
     by_name = {s.name: s for s in index.sources}
-    if split is None:
+    if names is not None:
+        if split is not None or every != 1:
+            raise ValueError("load_scene: give either names or split/every, not both")
+        unknown = [n for n in names if n not in by_name]
+        if unknown:
+            raise ValueError(f"{root}: unknown frame names {unknown[:5]}")
+        chosen = list(names)
+    elif split is None:
         chosen = [s.name for s in index.sources][::every]
     elif split in index.splits:
         chosen = index.splits[split][::every]
