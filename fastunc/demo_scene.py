@@ -267,7 +267,8 @@ _HITS = {"box": _hit_box, "sphere": _hit_sphere, "cylinder": _hit_cylinder}
 def _hit_room(o, d):
     """Exit distance from inside the room box, and the face id (0..5: -x,+x,-y,+y,floor,ceiling)."""
     hi = np.asarray(ROOM_SIZE)
-    t_axis = np.where(d > 0, _safe_div(hi - o, d), _safe_div(-o, d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_axis = np.where(d > 0, (hi - o) / d, np.where(d < 0, -o / d, np.inf))
     axis = np.argmin(t_axis, axis=1)
     t = t_axis[np.arange(len(d)), axis]
     face = 2 * axis + (d[np.arange(len(d)), axis] > 0)
