@@ -116,7 +116,7 @@ def _check_name(name: str) -> str:
     return name
 
 
-def atomic_write_text(path, text: str) -> None:
+def _atomic_write_text(path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and an atomic rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,7 +172,7 @@ def write_poses(path, c2w, names=None, fmt: str = "matrix") -> Path:
         if names is not None:
             fields.insert(0, names[i])
         lines.append(" ".join(fields))
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    _atomic_write_text(path, "\n".join(lines) + "\n")
     log.debug("wrote %d poses to %s (%s)", len(c2w), path, fmt)
     return Path(path)
 

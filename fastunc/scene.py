@@ -225,17 +225,23 @@ class Scene:
 # image reading, registration, downscaling
 
 
+def _imread(path, what: str) -> np.ndarray:
+    """``cv2.imread`` as stored (no conversion); FileNotFoundError / ValueError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"unreadable {what} image: {path}")
+    return img
+
+
 def read_rgb(path) -> np.ndarray:
     """Read a colour image as [H, W, 3] uint8 RGB (grey is expanded, alpha dropped).
 
     FileNotFoundError if missing, ValueError if it cannot be decoded or is not 8-bit.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"colour image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"unreadable colour image: {path}")
+    img = _imread(path, "colour")
     if img.dtype != np.uint8:
         raise ValueError(f"colour image must be 8-bit, got {img.dtype}: {path}")
     if img.ndim == 2:
@@ -251,12 +257,7 @@ def read_depth(path, scale: float) -> np.ndarray:
     uint16 images: 0 and 65535 are invalid.  Float images: non-finite and ``<= 0`` are invalid.
     FileNotFoundError if missing; ValueError if undecodable, multi-channel or 8-bit.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"depth image not found: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"unreadable depth image: {path}")
+    raw = _imread(path, "depth")
     if raw.ndim != 2:
         raise ValueError(f"depth image must have one channel, got shape {raw.shape}: {path}")
     if raw.dtype == np.uint16:
