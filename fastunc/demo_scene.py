@@ -192,6 +192,11 @@ def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
     return t * t * (3 - 2 * t)
 
 
+def _window(x: np.ndarray, half: float, edge: float = 0.015) -> np.ndarray:
+    """1 on ``|x| < half``, 0 outside, with ``smoothstep`` ramps ``2 * edge`` wide."""
+    return _smoothstep(-half - edge, -half + edge, x) * (1 - _smoothstep(half - edge, half + edge, x))
+
+
 def _mix(c1, c2, w: np.ndarray) -> np.ndarray:
     """Blend colours per point: ``c1 (1 - w) + c2 w`` -> [N, 3]."""
     return np.asarray(c1)[None] * (1 - w[:, None]) + np.asarray(c2)[None] * w[:, None]
@@ -345,8 +350,7 @@ def _shade_room(room: dict, x: np.ndarray, face: np.ndarray):
         for wk, ps, pz, hw, hh, c1, c2, fr in room["posters"]:
             if wk != k:
                 continue
-            inside = _smoothstep(-hw - 0.015, -hw + 0.015, s - ps) * (1 - _smoothstep(hw - 0.015, hw + 0.015, s - ps)) \
-                * _smoothstep(-hh - 0.015, -hh + 0.015, z - pz) * (1 - _smoothstep(hh - 0.015, hh + 0.015, z - pz))
+            inside = _window(s - ps, hw) * _window(z - pz, hh)
             rad = np.hypot(s - ps, z - pz)
             pw = _smoothstep(-0.4, 0.4, np.sin(2 * np.pi * fr * rad) + np.sin(2 * np.pi * fr * 0.5 * (s - ps)))
             pc = _mix(c1, c2, pw)
