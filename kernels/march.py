@@ -232,10 +232,10 @@ def march_rays(
     starts = (torch.cumsum(counts, 0, dtype=torch.int64) - counts).to(torch.int32)
     total = int(counts.sum()) if n else 0
     packed_info = torch.stack([starts, counts], 1).contiguous()
-    t = torch.empty(total, dtype=torch.float32, device=dev)
-    deltas = torch.empty_like(t)
-    ray_indices = torch.empty(total, dtype=torch.int32, device=dev)
-    positions = torch.empty((total, 3), dtype=torch.float32, device=dev)
+    t = torch.zeros(total, dtype=torch.float32, device=dev)
+    deltas = torch.zeros_like(t)
+    ray_indices = torch.zeros(total, dtype=torch.int32, device=dev)
+    positions = torch.zeros((total, 3), dtype=torch.float32, device=dev)
     if total:
         write_k(*args, packed_info, ray_indices, t, deltas, positions)
     return PackedSamples(packed_info, ray_indices, t, deltas, positions, dirs[ray_indices.long()].contiguous())
@@ -281,12 +281,14 @@ def _kernels():
             g_lo = guide_t[r] - guide_k * guide_std[r]
             g_hi = guide_t[r] + guide_k * guide_std[r]
         start = 0
+        cap = max_samples
         if ti.static(write):
             start = packed_info[r, 0]
+            cap = packed_info[r, 1]  # never write past the slots the count pass reserved
         n = 0
         t = t0 + jitter[r] * step
         eps = 1e-3 * ti.min(cell[0], ti.min(cell[1], cell[2]))
-        while t < t1 and n < max_samples:
+        while t < t1 and n < cap:
             x = o + t * d
             ijk = ti.Vector([0, 0, 0])
             for a in ti.static(range(3)):
@@ -327,8 +329,11 @@ def _kernels():
               occ: u1, res: ti.i32, step: ti.f32, max_samples: ti.i32, guide_k: ti.f32, guide_step: ti.f32,
               packed_info: i2, ray_indices: i1, t_out: f1, d_out: f1, x_out: f2):
         for r in range(origins.shape[0]):
-            march_one(r, origins, dirs, near, far, jitter, guide_t, guide_std, aabb, occ, res, step,
-                      max_samples, guide_k, guide_step, packed_info, ray_indices, t_out, d_out, x_out, True)
+            # the count pass and this pass compile separately; should rounding ever differ, a ray keeps
+            # the samples written (slots left over stay zero and belong to no ray's range)
+            packed_info[r, 1] = march_one(r, origins, dirs, near, far, jitter, guide_t, guide_std, aabb, occ, res,
+                                          step, max_samples, guide_k, guide_step, packed_info, ray_indices, t_out,
+                                          d_out, x_out, True)
 
     return count, write
 

@@ -64,7 +64,8 @@ def init_taichi(arch: str | None = None) -> str:
         raise ValueError(f"arch must be one of {sorted(archs)}, got {arch!r}")
     n = num_threads()
     torch.set_num_threads(n)
-    kwargs = dict(arch=archs[arch], offline_cache=True, log_level=ti.WARN, default_fp=ti.f32)
+    # fast_math off: the marcher's count and write passes must round identically
+    kwargs = dict(arch=archs[arch], offline_cache=True, log_level=ti.WARN, default_fp=ti.f32, fast_math=False)
     if arch == "cpu":
         kwargs["cpu_max_num_threads"] = n
     ti.init(**kwargs)

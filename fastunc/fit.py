@@ -1,0 +1,456 @@
+"""``fastunc fit``: train U-NeRF on a posed RGB-D scene (paper Sec. III-A).
+
+Loss per ray (rays drawn uniformly over all pixels of all training images)::
+
+    V_c = color_var + color_var_floor,   V_z = depth_var + depth_var_floor
+    L_color = sg(V_c ** zeta) * mean_rgb( (C - C_gt)^2 / V_c + log V_c )     (beta-NLL, zeta in [0, 1])
+    L_depth = (t - t_gt)^2 / V_z + log V_z              (valid-depth pixels only; t along the ray)
+    L = mean(L_color) + lambda_depth * mean_valid(L_depth)
+
+The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
+the field's density during training (cells the field finds empty are pruned; the depth prior
+keeps the rest). Training rays with measured depth use depth-guided sampling around it.
+
+Run folder (``--out``): ``config.json`` (resolved), ``checkpoint.pt`` (atomic; model, optimiser,
+grid, iteration), ``metrics.json``, ``preview/*.png`` (held-out frame: RGB, depth, colour sigma,
+depth sigma, error maps). ``--resume`` continues from ``checkpoint.pt``; all randomness is drawn
+from generators seeded by ``(seed, iteration)``, so a resumed run ends where an uninterrupted
+one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json
+from .kernels import OccupancyGrid
+from .kernels.runtime import check_backend, init_taichi
+from .scene import Frame, load_scene, scene_bounds
+from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, render_rays
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FitConfig", "fit", "load_run", "TrainingDiverged", "preview_panel"]
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+METRICS = "metrics.json"
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN/inf; the last good checkpoint is kept."""
+
+
+@dataclass
+class FitConfig:
+    """Everything ``fastunc fit`` needs; saved resolved in the run folder."""
+
+    scene: str = ""  # scene folder ("" = the built-in demo scene)
+    out: str = "runs/fit"  # run folder
+    split: str = "train"  # training split
+    every: int = 1  # every k-th frame of the split (few-view setting)
+    downscale: int = 1  # image downscale factor
+    eval_split: str = "test"  # held-out split for previews and eval
+    iters: int = 2000  # optimisation steps
+    batch_rays: int = 4096  # rays per step
+    seed: int = 0
+    backend: str = "taichi"  # "taichi" kernels or their "torch" twins
+    lr: float = 1e-2  # Adam learning rate (hash table and MLPs)
+    lr_final_factor: float = 0.05  # learning rate at the last step, relative (cosine decay)
+    warmup_iters: int = 50  # linear learning-rate warm-up
+    adam_eps: float = 1e-15  # hash grids need a tiny epsilon (rare table rows)
+    weight_decay_mlp: float = 1e-6
+    zeta: float = 0.5  # beta-NLL exponent (0 = plain NLL, 1 = MSE-like)
+    lambda_depth: float = 0.1  # weight of the depth NLL
+    color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
+    depth_var_floor: float = 1e-5  # added to the rendered depth variance in the loss (m^2)
+    grid_resolution: int = 128  # occupancy cells per axis
+    grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
+    grid_update_every: int = 200  # refresh period (steps); 0 = never
+    grid_warmup: int = 400  # first refresh after this many steps
+    grid_threshold: float = 0.5  # density (1/m) under which a cell is pruned
+    bounds_percentile: float = 0.5  # scene AABB from depth percentiles ...
+    bounds_margin: float = 0.15  # ... plus this margin (m)
+    log_every: int = 50  # metrics history period
+    ckpt_every: int = 500  # checkpoint period
+    preview_every: int = 0  # preview period (0 = only at the end)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    march: MarchConfig = dataclasses.field(default_factory=MarchConfig)
+
+    def validate(self) -> "FitConfig":
+        check_backend(self.backend)
+        if not 0.0 <= self.zeta <= 1.0:
+            raise ValueError(f"zeta must be in [0, 1], got {self.zeta}")
+        for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lambda_depth < 0:
+            raise ValueError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
+        self.field.use_bf16()  # validates the option string
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "config") -> "FitConfig":
+        """Build from a (possibly partial) dict; unknown keys raise ValueError naming them."""
+        d = dict(d)
+        sub = {"field": FieldConfig, "march": MarchConfig}
+        kwargs = {}
+        names = {f.name for f in dataclasses.fields(cls)}
+        for k, v in d.items():
+            if k not in names:
+                raise ValueError(f"{where}: unknown option {k!r}")
+            if k in sub:
+                if not isinstance(v, dict):
+                    raise ValueError(f"{where}: {k!r} must be a table/object")
+                fnames = {f.name for f in dataclasses.fields(sub[k])}
+                bad = set(v) - fnames
+                if bad:
+                    raise ValueError(f"{where}: unknown option(s) {sorted(bad)} in {k!r}")
+                v = sub[k](**v)
+            kwargs[k] = v
+        return cls(**kwargs)
+
+
+def read_config_file(path) -> dict:
+    """Read a JSON or TOML config file into a dict (errors name the file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such config file")
+    if path.suffix == ".toml":
+        import tomllib
+
+        try:
+            return tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{path}: invalid TOML ({e})") from None
+    return read_json(path)
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+class RayData:
+    """All training pixels, kept as images; rays are built per batch.
+
+    Tensors: ``rgb`` [N, H, W, 3] uint8, ``depth`` [N, H, W] float32 z-depth (0 invalid),
+    ``K`` [N, 3, 3], ``c2w`` [N, 4, 4] (float32).
+    """
+
+    def __init__(self, frames: list[Frame]):
+        if not frames:
+            raise ValueError("no training frames")
+        hw = {f.hw for f in frames}
+        if len(hw) != 1:
+            raise ValueError(f"training frames differ in size: {sorted(hw)}")
+        self.H, self.W = frames[0].hw
+        self.rgb = torch.from_numpy(np.stack([f.rgb for f in frames]))
+        self.depth = torch.from_numpy(np.stack([f.depth for f in frames]).astype(np.float32))
+        self.K = torch.from_numpy(np.stack([f.K for f in frames])).float()
+        self.c2w = torch.from_numpy(np.stack([f.c2w for f in frames])).float()
+        self.names = [f.name for f in frames]
+
+    @property
+    def n_pixels(self) -> int:
+        return self.rgb.shape[0] * self.H * self.W
+
+    def batch(self, n: int, gen: torch.Generator):
+        """Random rays: origins [n, 3], dirs [n, 3], rgb [n, 3] in [0, 1], guide t [n] (<= 0: none)."""
+        flat = torch.randint(0, self.n_pixels, (n,), generator=gen)
+        img = flat // (self.H * self.W)
+        pix = flat % (self.H * self.W)
+        v, u = pix // self.W, pix % self.W
+        o, d, dz = camera_rays(self.K[img], self.c2w[img], u, v)
+        rgb = self.rgb[img, v, u].float() / 255.0
+        z = self.depth[img, v, u]
+        t_gt = torch.where(z > 0, z / dz, torch.full_like(z, -1.0))
+        return o, d, rgb, t_gt
+
+
+def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:
+    """[P, 3] world points back-projected from the frames' valid depth (subsampled)."""
+    from .geometry import backproject
+
+    pts = []
+    for f in frames:
+        p = backproject(f.depth, f.K, f.c2w)[f.valid]
+        pts.append(p[:: max(1, math.ceil(len(p) / max_per_frame))])
+    return torch.from_numpy(np.concatenate(pts).astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# loss
+
+
+def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig) -> tuple[torch.Tensor, dict]:
+    """beta-NLL color + lambda * depth NLL (module docstring). Returns the loss and float stats."""
+    vc = out.color_var + cfg.color_var_floor
+    se = (out.color - rgb_gt) ** 2  # [R, 3]
+    nll_c = (se / vc[:, None] + torch.log(vc)[:, None]).mean(1)
+    w = vc.detach() ** cfg.zeta if cfg.zeta > 0 else torch.ones_like(vc)
+    l_color = (w * nll_c).mean()
+    valid = t_gt > 0
+    if bool(valid.any()) and cfg.lambda_depth > 0:
+        vz = out.depth_var[valid] + cfg.depth_var_floor
+        l_depth = ((out.depth[valid] - t_gt[valid]) ** 2 / vz + torch.log(vz)).mean()
+    else:
+        l_depth = torch.zeros((), dtype=l_color.dtype)
+    loss = l_color + cfg.lambda_depth * l_depth
+    mse = float(se.mean())
+    stats = {"loss": float(loss), "l_color": float(l_color), "l_depth": float(l_depth),
+             "psnr": -10.0 * math.log10(max(mse, 1e-12)),
+             "depth_mae_m": float((out.depth[valid] - t_gt[valid]).abs().mean()) if bool(valid.any()) else float("nan")}
+    return loss, stats
+
+
+# --------------------------------------------------------------------------------------------
+# run folder
+
+
+def _lr_factor(it: int, cfg: FitConfig) -> float:
+    if it < cfg.warmup_iters:
+        return (it + 1) / cfg.warmup_iters
+    p = (it - cfg.warmup_iters) / max(1, cfg.iters - cfg.warmup_iters)
+    return cfg.lr_final_factor + (1 - cfg.lr_final_factor) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
+
+
+def _make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Adam:
+    mlp = [p for n, p in model.named_parameters() if n != "table"]
+    return torch.optim.Adam([{"params": [model.table], "weight_decay": 0.0},
+                             {"params": mlp, "weight_decay": cfg.weight_decay_mlp}],
+                            lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
+
+
+def _gen(seed: int, it: int, stream: int) -> torch.Generator:
+    """Generator for iteration ``it`` of random stream ``stream`` (resume-exact randomness)."""
+    return torch.Generator().manual_seed((seed * 1_000_003 + it) * 7 + stream)
+
+
+def load_run(run_dir, *, map_grid: bool = True) -> tuple[UNeRF, OccupancyGrid, FitConfig, dict]:
+    """Load a fit run: ``(model, grid, config, checkpoint)``; clear errors for bad folders."""
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise FileNotFoundError(f"{run}: no such run folder")
+    ck_path = run / CHECKPOINT
+    if not ck_path.is_file():
+        raise FileNotFoundError(f"{run}: not a fit run (no {CHECKPOINT}); run `fastunc fit` first")
+    try:
+        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise ValueError(f"{ck_path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+    for key in ("config", "model", "grid", "iteration"):
+        if key not in ck:
+            raise ValueError(f"{ck_path}: not a fastunc fit checkpoint (missing {key!r})")
+    cfg = FitConfig.from_dict(ck["config"], where=str(ck_path))
+    model = UNeRF(cfg.field, ck["model"]["aabb"], seed=cfg.seed)
+    model.load_state_dict(ck["model"])
+    grid = OccupancyGrid.from_state_dict(ck["grid"])
+    return model, grid, cfg, ck
+
+
+def _resolve_scene(cfg: FitConfig) -> Path:
+    if cfg.scene:
+        return Path(cfg.scene)
+    from .demo_scene import default_demo_scene
+
+    return Path(default_demo_scene())
+
+
+def preview_panel(render: dict, frame: Frame, depth_range: tuple[float, float]) -> np.ndarray:
+    """Side-by-side [H, 6W(ish), 3] uint8: GT, RGB, depth, colour sigma, depth sigma, error maps."""
+    from .viz import colorize, hstack_panels
+
+    rgb = (np.clip(render["rgb"], 0, 1) * 255).astype(np.uint8)
+    valid = frame.valid
+    err_c = np.sqrt(((render["rgb"] - frame.rgb / 255.0) ** 2).mean(-1))
+    err_z = np.abs(render["depth"] - frame.depth)
+    lo, hi = depth_range
+    panels = [
+        ("ground truth", frame.rgb), ("render", rgb),
+        ("depth", colorize(render["depth"], "turbo", lo, hi)),
+        ("gt depth", colorize(frame.depth, "turbo", lo, hi, invalid=~valid)),
+        ("color sigma", colorize(np.sqrt(render["color_var"]), "inferno")),
+        ("color |err|", colorize(err_c, "inferno")),
+        ("depth sigma", colorize(np.sqrt(render["depth_var"]), "inferno")),
+        ("depth |err|", colorize(err_z, "inferno", invalid=~valid)),
+    ]
+    return hstack_panels(panels, cols=4)
+
+
+class _Preview:
+    def __init__(self, cfg: FitConfig, scene_path: Path):
+        self.frame = None
+        try:
+            held = load_scene(scene_path, downscale=cfg.downscale, split=cfg.eval_split)
+            self.frame = held.frames[len(held.frames) // 2]
+        except ValueError as e:
+            log.warning("no preview frame (%s)", e)
+
+    def write(self, path: Path, model, grid, cfg: FitConfig) -> None:
+        if self.frame is None:
+            return
+        f = self.frame
+        H, W = f.hw
+        r = render_image(model, grid, cfg.march, f.K, f.c2w, H, W, backend=cfg.backend)
+        d = f.depth[f.valid]
+        rng = (float(d.min()), float(d.max())) if d.size else (0.0, 5.0)
+        atomic_write_png(path, preview_panel(r, f, rng))
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+
+def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True) -> dict:
+    """Train U-NeRF per ``cfg``; returns the summary written to ``metrics.json``.
+
+    Raises:
+        TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
+        FileNotFoundError / ValueError: bad scene or run folder.
+    """
+    cfg.validate()
+    init_taichi()
+    out = Path(cfg.out)
+    ck_path = out / CHECKPOINT
+    start_it = 0
+    history: list[dict] = []
+    train_seconds = 0.0
+    if resume:
+        if not ck_path.is_file():
+            raise FileNotFoundError(f"{out}: --resume given but there is no {CHECKPOINT}")
+        model, grid, saved_cfg, ck = load_run(out)
+        if saved_cfg.iters != cfg.iters:
+            log.info("resuming with iters=%d (was %d)", cfg.iters, saved_cfg.iters)
+        cfg = dataclasses.replace(saved_cfg, iters=cfg.iters, out=cfg.out)
+        start_it = int(ck["iteration"])
+        history = list(ck.get("history", []))
+        train_seconds = float(ck.get("train_seconds", 0.0))
+    scene_path = _resolve_scene(cfg)
+    t_load = time.perf_counter()
+    scene = load_scene(scene_path, downscale=cfg.downscale, split=cfg.split, every=cfg.every)
+    frames = scene.frames_of(cfg.split) if cfg.split in scene.splits else scene.frames
+    data = RayData(frames)
+    log.info("training on %d frames (%dx%d) of %s, load %.1fs", len(frames), data.W, data.H, scene_path,
+             time.perf_counter() - t_load)
+    if not resume:
+        lo, hi = scene_bounds(frames, percentile=cfg.bounds_percentile, margin=cfg.bounds_margin)
+        cams = np.stack([f.c2w[:3, 3] for f in frames])
+        lo, hi = np.minimum(lo, cams.min(0) - 0.05), np.maximum(hi, cams.max(0) + 0.05)
+        aabb = torch.tensor(np.concatenate([lo, hi]), dtype=torch.float32)
+        model = UNeRF(cfg.field, aabb, seed=cfg.seed)
+        grid = OccupancyGrid(aabb, cfg.grid_resolution)
+        grid.mark_points(depth_points(frames), dilate=cfg.grid_dilate)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
+    prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()
+    opt = _make_optimizer(model, cfg)
+    if resume:
+        opt.load_state_dict(ck["optimizer"])
+    preview = _Preview(cfg, scene_path)
+
+    def save(it: int):
+        atomic_torch_save(ck_path, {
+            "version": 1, "iteration": it, "config": {**asdict(cfg), "scene": str(scene_path)},
+            "model": model.state_dict(), "optimizer": opt.state_dict(),
+            "grid": {**grid.state_dict(), "prior": prior}, "history": history, "train_seconds": train_seconds,
+            "train_frames": data.names, "image_hw": [data.H, data.W], "K": data.K[0].tolist(),
+        })
+
+    bar = tqdm(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress, dynamic_ncols=True)
+    stats = {}
+    rays_done, t_window = 0, time.perf_counter()
+    t0 = time.perf_counter()
+    for it in range(start_it, cfg.iters):
+        if cfg.grid_update_every and it >= cfg.grid_warmup and (it - cfg.grid_warmup) % cfg.grid_update_every == 0:
+            g = _gen(cfg.seed, it, 2)
+            grid.update(lambda x: model.density(x, cfg.backend), decay=0.9, threshold=cfg.grid_threshold, generator=g)
+            grid.occupied &= prior  # never march where the depth prior saw nothing
+        gen = _gen(cfg.seed, it, 1)
+        o, d, rgb_gt, t_gt = data.batch(cfg.batch_rays, gen)
+        jitter = torch.rand(cfg.batch_rays, generator=gen) * 0.999
+        f = _lr_factor(it, cfg)
+        for pg in opt.param_groups:
+            pg["lr"] = cfg.lr * f
+        out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, backend=cfg.backend)
+        loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg)
+        if not math.isfinite(stats["loss"]):
+            bar.close()
+            raise TrainingDiverged(
+                f"loss became {stats['loss']} at iteration {it}; kept the last good checkpoint {ck_path}"
+                if ck_path.is_file() else f"loss became {stats['loss']} at iteration {it} (no checkpoint yet)")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        rays_done += cfg.batch_rays
+        bar.update(1)
+        if (it + 1) % 10 == 0 or it + 1 == cfg.iters:
+            now = time.perf_counter()
+            rps = rays_done / max(now - t_window, 1e-9)
+            rays_done, t_window = 0, now
+            bar.set_postfix(loss=f"{stats['loss']:.3f}", psnr=f"{stats['psnr']:.2f}", rays_s=f"{rps/1e3:.1f}k",
+                            spr=f"{out_r.n_samples / cfg.batch_rays:.0f}")
+            stats["rays_per_s"] = rps
+        if (it + 1) % cfg.log_every == 0 or it + 1 == cfg.iters:
+            history.append({"iter": it + 1, **stats, "samples_per_ray": out_r.n_samples / cfg.batch_rays,
+                            "occupied": grid.occupied_fraction, "lr": cfg.lr * f,
+                            "seconds": train_seconds + time.perf_counter() - t0})
+        if (it + 1) % cfg.ckpt_every == 0 or it + 1 == cfg.iters:
+            train_seconds += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            save(it + 1)
+        if cfg.preview_every and (it + 1) % cfg.preview_every == 0:
+            preview.write(out / "preview" / f"iter-{it + 1:06d}.png", model, grid, cfg)
+    bar.close()
+    train_seconds += time.perf_counter() - t0
+    if start_it < cfg.iters:
+        save(cfg.iters)
+    preview.write(out / "preview" / "final.png", model, grid, cfg)
+    summary = {"iters": cfg.iters, "train_seconds": train_seconds, "final": stats, "history": history,
+               "train_frames": len(frames), "image_hw": [data.H, data.W], "scene": str(scene_path),
+               "occupied_fraction": grid.occupied_fraction}
+    atomic_write_json(out / METRICS, summary)
+    return summary
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def _fit_cli(args) -> int:
+    base = read_config_file(args.config) if args.config else {}
+    cfg = FitConfig.from_dict(base, where=args.config or "config")
+    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend"):
+        v = getattr(args, k)
+        if v is not None:
+            setattr(cfg, k, v)
+    if args.scene is not None:
+        cfg.scene = args.scene
+    summary = fit(cfg, resume=args.resume)
+    fin = summary["final"]
+    print(f"fit done: {summary['iters']} iters in {summary['train_seconds']:.0f}s, train PSNR {fin.get('psnr', 0):.2f} dB, "
+          f"train depth MAE {100 * fin.get('depth_mae_m', float('nan')):.2f} cm -> {cfg.out}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("fit", help="train U-NeRF on a posed RGB-D scene")
+    p.add_argument("scene", nargs="?", default=None, help="scene folder (default: the built-in demo scene)")
+    p.add_argument("--out", help="run folder (default runs/fit)")
+    p.add_argument("--iters", type=int, help="optimisation steps (default 2000)")
+    p.add_argument("--downscale", type=int, help="image downscale factor")
+    p.add_argument("--split", help="training split (default train)")
+    p.add_argument("--every", type=int, help="use every k-th frame of the split")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--backend", choices=["taichi", "torch"])
+    p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
+    p.set_defaults(func=_fit_cli)

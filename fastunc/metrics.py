@@ -1,0 +1,76 @@
+"""Image and uncertainty metrics: PSNR, sparsification curves, AUSE, Spearman correlation.
+
+AUSE (area under the sparsification error) follows Bayes' Rays / CF-NeRF: remove the pixels
+with the highest predicted uncertainty in steps of fraction ``f``; the RMSE of what remains,
+normalised by the RMSE of all pixels, is the sparsification curve. The oracle curve removes
+pixels by their true error. AUSE = mean over ``f`` of (curve - oracle) (trapezoid on
+``f`` in [0, 1 - 1/steps]); 0 for a perfect ordering, about the oracle's area for a random one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["psnr", "sparsification_curve", "ause", "spearman"]
+
+
+def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of images in [0, 1] (optionally over ``mask`` pixels)."""
+    d = (np.asarray(pred, np.float64) - np.asarray(target, np.float64)) ** 2
+    if mask is not None:
+        d = d[mask]
+    mse = float(d.mean())
+    return float("inf") if mse == 0 else -10.0 * np.log10(mse)
+
+
+def sparsification_curve(sq_error: np.ndarray, order_key: np.ndarray, steps: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """RMSE of the pixels kept after removing, highest ``order_key`` first, fractions f = k/steps.
+
+    Args:
+        sq_error: [P] squared errors per pixel.
+        order_key: [P] removal key (uncertainty; or the error itself for the oracle).
+        steps: number of fractions (0, 1/steps, ..., (steps-1)/steps).
+
+    Returns:
+        fractions [steps], normalised RMSE [steps] (1 at f = 0).
+    """
+    e = np.asarray(sq_error, np.float64).ravel()
+    k = np.asarray(order_key, np.float64).ravel()
+    if e.shape != k.shape or e.size == 0:
+        raise ValueError(f"sparsification_curve: sq_error and order_key must be same-size non-empty, got {e.shape}, {k.shape}")
+    order = np.argsort(-k, kind="stable")  # highest key removed first
+    e_sorted = e[order]
+    # mean of the remaining suffix e_sorted[n_removed:]
+    suffix_sum = np.cumsum(e_sorted[::-1])[::-1]
+    n = e.size
+    fr = np.arange(steps) / steps
+    removed = np.floor(fr * n).astype(int)
+    remaining = n - removed
+    rmse = np.sqrt(suffix_sum[removed] / remaining)
+    full = np.sqrt(suffix_sum[0] / n)
+    return fr, rmse / max(full, 1e-30)
+
+
+def ause(sq_error: np.ndarray, uncertainty: np.ndarray, steps: int = 100) -> dict:
+    """AUSE of ``uncertainty`` w.r.t. ``sq_error`` [P], with curves (see module docstring)."""
+    fr, curve = sparsification_curve(sq_error, uncertainty, steps)
+    _, oracle = sparsification_curve(sq_error, sq_error, steps)
+    gap = curve - oracle
+    area = float(np.trapezoid(gap, fr) / (fr[-1] - fr[0])) if steps > 1 else float(gap[0])
+    return {"ause": area, "fractions": fr, "curve": curve, "oracle": oracle}
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Average 0-based ranks (ties share the mean rank)."""
+    _, inv, counts = np.unique(np.asarray(x, np.float64).ravel(), return_inverse=True, return_counts=True)
+    avg = np.cumsum(counts) - (counts - 1) / 2.0 - 1.0
+    return avg[inv]
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two same-size arrays."""
+    ra, rb = _ranks(a), _ranks(b)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    den = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / den) if den > 0 else 0.0

@@ -1,0 +1,271 @@
+"""U-NeRF: a hash-grid radiance field with per-sample color variance (paper Sec. III-A).
+
+Field, per sample at world position ``x`` seen from unit direction ``d``::
+
+    h        = hash_encode(x)                                  [L*F]
+    raw, g   = density_mlp(h)                                  (1, geo_dim)
+    sigma    = trunc_exp(raw)                                  safe exponential
+    c, s~    = color_mlp(g, SH(d))                             (3, 1)
+    rgb      = sigmoid(c);  svar = softplus(s~) + svar_floor   per-sample color mean, variance
+
+Rendering a ray composites (see :mod:`fastunc.kernels.composite`) the color mean
+``C = sum w c``, color variance ``V_c = sum w^2 s``, depth ``z = sum w t`` and depth variance
+``V_z = sum w (t - z)^2``. Depths here are distances ``t`` along the unit ray; multiply by the
+ray's camera-frame ``dz`` for z-depth (variances by ``dz**2``).
+
+The MLPs are torch (optionally bf16 autocast where the CPU has AMX/AVX512-BF16); encoding,
+marching and compositing are the Taichi kernels (``backend="taichi"``) or their twins.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .kernels import HashGridConfig, OccupancyGrid, composite, hash_encode, march_rays
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FieldConfig", "MarchConfig", "UNeRF", "RayBundleOutput", "render_rays", "sh_encode"]
+
+
+@dataclass
+class FieldConfig:
+    """Shape of the U-NeRF field."""
+
+    n_levels: int = 16  # hash-grid levels L
+    n_features: int = 2  # features per level F
+    log2_table_size: int = 19  # rows per level (at most 2**T)
+    base_resolution: int = 16  # coarsest grid resolution over the AABB
+    finest_resolution: int = 1024  # finest grid resolution over the AABB
+    hidden: int = 64  # density MLP width
+    geo_dim: int = 15  # geometry features passed to the color MLP
+    color_hidden: int = 64  # color MLP width
+    sh_degree: int = 4  # spherical-harmonics degree of the view-direction encoding (deg**2 dims)
+    svar_floor: float = 1e-4  # floor of the per-sample color variance
+    bf16: str = "auto"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
+
+    @property
+    def grid(self) -> HashGridConfig:
+        return HashGridConfig(self.n_levels, self.n_features, self.log2_table_size, self.base_resolution,
+                              self.finest_resolution)
+
+    def use_bf16(self) -> bool:
+        if self.bf16 not in ("auto", "on", "off"):
+            raise ValueError(f"FieldConfig.bf16 must be 'auto', 'on' or 'off', got {self.bf16!r}")
+        if self.bf16 == "auto":
+            try:
+                return bool(torch.cpu._is_amx_tile_supported())
+            except Exception:  # pragma: no cover - older torch
+                return False
+        return self.bf16 == "on"
+
+
+@dataclass
+class MarchConfig:
+    """How rays are sampled (distances in metres along the unit ray)."""
+
+    near: float = 0.05  # closest sample
+    far: float = 20.0  # farthest sample (the AABB clips further)
+    step: float = 0.01  # marching step outside the depth-guide interval
+    max_samples: int = 256  # cap per ray
+    guide_k: float = 3.0  # depth-guided interval: measured depth +- k * std
+    guide_std: float = 0.02  # std of the measured depth (m)
+    guide_step: float = 0.004  # marching step inside the guide interval
+    t_thresh: float = 1e-4  # early-termination transmittance
+
+
+class _TruncExp(torch.autograd.Function):
+    """exp(x) with the backward's exp clamped at x <= 15 (keeps early density gradients finite)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        (x,) = ctx.saved_tensors
+        return g * torch.exp(x.clamp(-15.0, 15.0))
+
+
+def trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    return _TruncExp.apply(x)
+
+
+def sh_encode(d: torch.Tensor, degree: int) -> torch.Tensor:
+    """Real spherical harmonics of unit directions [N, 3] up to ``degree`` (1..4) -> [N, degree**2]."""
+    if degree not in (1, 2, 3, 4):
+        raise ValueError(f"sh_degree must be 1..4, got {degree}")
+    x, y, z = d.unbind(-1)
+    out = [torch.full_like(x, 0.28209479177387814)]
+    if degree > 1:
+        out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
+    if degree > 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out += [1.0925484305920792 * x * y, -1.0925484305920792 * y * z, 0.94617469575755997 * zz - 0.31539156525251999,
+                -1.0925484305920792 * x * z, 0.54627421529603959 * (xx - yy)]
+    if degree > 3:
+        out += [0.59004358992664352 * y * (-3.0 * xx + yy), 2.8906114426405538 * x * y * z,
+                0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
+                0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
+                0.59004358992664352 * x * (-xx + 3.0 * yy)]
+    return torch.stack(out, -1)
+
+
+class UNeRF(nn.Module):
+    """The U-NeRF field over a scene AABB.
+
+    Args:
+        cfg: field shape.
+        aabb: [6] world box ``(min xyz, max xyz)`` (metres).
+        seed: seeds the table and MLP initialisation.
+    """
+
+    def __init__(self, cfg: FieldConfig, aabb: torch.Tensor, seed: int = 0):
+        super().__init__()
+        self.cfg = cfg
+        gen = torch.Generator().manual_seed(seed)
+        grid = cfg.grid
+        self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).reshape(6).clone())
+        self.table = nn.Parameter(grid.init_table(gen))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.density_mlp = nn.Sequential(nn.Linear(grid.out_dim, cfg.hidden), nn.ReLU(),
+                                             nn.Linear(cfg.hidden, 1 + cfg.geo_dim))
+            self.color_mlp = nn.Sequential(nn.Linear(cfg.geo_dim + cfg.sh_degree**2, cfg.color_hidden), nn.ReLU(),
+                                           nn.Linear(cfg.color_hidden, cfg.color_hidden), nn.ReLU(),
+                                           nn.Linear(cfg.color_hidden, 4))
+        self._bf16 = cfg.use_bf16()
+
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16)
+
+    def encode(self, x: torch.Tensor, backend: str = "taichi") -> torch.Tensor:
+        """[S, 3] world positions -> [S, L*F] hash features."""
+        return hash_encode(x.contiguous(), self.table, self.aabb, self.cfg.grid, backend=backend)
+
+    def density(self, x: torch.Tensor, backend: str = "taichi") -> torch.Tensor:
+        """[S, 3] world positions -> [S] densities (1/m)."""
+        with self._autocast():
+            raw = self.density_mlp(self.encode(x, backend))
+        return trunc_exp(raw[:, 0].float())
+
+    def forward(self, x: torch.Tensor, dir_feat: torch.Tensor, backend: str = "taichi"):
+        """Evaluate the field.
+
+        Args:
+            x: [S, 3] world positions.
+            dir_feat: [S, sh_degree**2] SH encoding of the sample directions (see :func:`sh_encode`).
+
+        Returns:
+            sigma [S], rgb [S, 3] in (0, 1), svar [S] (> svar_floor).
+        """
+        h = self.encode(x, backend)
+        with self._autocast():
+            out = self.density_mlp(h)
+            c = self.color_mlp(torch.cat([out[:, 1:], dir_feat.to(out.dtype)], dim=-1))
+        out, c = out.float(), c.float()
+        sigma = trunc_exp(out[:, 0])
+        rgb = torch.sigmoid(c[:, :3])
+        svar = F.softplus(c[:, 3]) + self.cfg.svar_floor
+        return sigma, rgb, svar
+
+    def config_dict(self) -> dict:
+        return asdict(self.cfg)
+
+
+@dataclass
+class RayBundleOutput:
+    """Per-ray renders (depths are distances along the unit ray)."""
+
+    color: torch.Tensor  # [R, 3]
+    color_var: torch.Tensor  # [R]
+    depth: torch.Tensor  # [R]
+    depth_var: torch.Tensor  # [R]
+    opacity: torch.Tensor  # [R]
+    n_samples: int = 0
+    extras: dict = field(default_factory=dict)
+
+
+def render_rays(
+    model: UNeRF,
+    grid: OccupancyGrid,
+    origins: torch.Tensor,  # [R, 3]
+    dirs: torch.Tensor,  # [R, 3]
+    march: MarchConfig,
+    *,
+    jitter: torch.Tensor | None = None,  # [R]
+    guide_t: torch.Tensor | None = None,  # [R], <= 0 where no measured depth
+    backend: str = "taichi",
+) -> RayBundleOutput:
+    """March, evaluate the field and composite a batch of rays.
+
+    Differentiable w.r.t. the model parameters (the marcher is not). ``guide_t`` enables
+    depth-guided sampling (training with measured depth).
+    """
+    samples = march_rays(
+        origins, dirs, grid, near=march.near, far=march.far, step=march.step, max_samples=march.max_samples,
+        jitter=jitter, guide_t=guide_t, guide_std=march.guide_std, guide_k=march.guide_k,
+        guide_step=march.guide_step if guide_t is not None else None, backend=backend,
+    )
+    ray_sh = sh_encode(dirs, model.cfg.sh_degree)  # per ray, gathered per sample
+    sigma, rgb, svar = model(samples.positions, ray_sh[samples.ray_indices.long()], backend=backend)
+    C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
+                                samples.packed_info, t_thresh=march.t_thresh, backend=backend)
+    return RayBundleOutput(C, Vc, z, Vz, O, samples.n_samples)
+
+
+def camera_rays(K: torch.Tensor, c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """Rays through pixels ``(u, v)`` (integer pixel indices; centres at +0.5) of posed cameras.
+
+    Args:
+        K: [B, 3, 3] or [3, 3] intrinsics; c2w: [B, 4, 4] or [4, 4] camera-to-world (OpenCV axes).
+        u, v: [B] column and row indices.
+
+    Returns:
+        origins [B, 3], unit dirs [B, 3] (world), dz [B] (camera-frame z of the unit direction:
+        z-depth = t * dz).
+    """
+    K = K.expand(u.shape[0], 3, 3) if K.dim() == 2 else K
+    c2w = c2w.expand(u.shape[0], 4, 4) if c2w.dim() == 2 else c2w
+    x = (u.float() + 0.5 - K[:, 0, 2]) / K[:, 0, 0]
+    y = (v.float() + 0.5 - K[:, 1, 2]) / K[:, 1, 1]
+    d_cam = torch.stack([x, y, torch.ones_like(x)], -1)
+    d_cam = d_cam / d_cam.norm(dim=-1, keepdim=True)
+    dirs = torch.einsum("bij,bj->bi", c2w[:, :3, :3], d_cam)
+    return c2w[:, :3, 3].contiguous(), dirs.contiguous(), d_cam[:, 2].contiguous()
+
+
+@torch.no_grad()
+def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, H: int, W: int, *,
+                 chunk: int = 1 << 15, backend: str = "taichi") -> dict:
+    """Render a full view.
+
+    Args:
+        K: [3, 3] intrinsics; c2w: [4, 4] camera-to-world (numpy or torch).
+        H, W: image size.
+
+    Returns:
+        numpy float32 arrays: ``rgb`` [H, W, 3], ``color_var`` [H, W], ``depth`` [H, W] (z-depth, m),
+        ``depth_var`` [H, W] (m^2, of the z-depth), ``opacity`` [H, W].
+    """
+    K = torch.as_tensor(K, dtype=torch.float32)
+    c2w = torch.as_tensor(c2w, dtype=torch.float32)
+    v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    u, v = u.reshape(-1), v.reshape(-1)
+    outs = {k: [] for k in ("rgb", "color_var", "depth", "depth_var", "opacity")}
+    for s in range(0, u.shape[0], chunk):
+        o, d, dz = camera_rays(K, c2w, u[s : s + chunk], v[s : s + chunk])
+        r = render_rays(model, grid, o, d, march, backend=backend)
+        outs["rgb"].append(r.color)
+        outs["color_var"].append(r.color_var)
+        outs["depth"].append(r.depth * dz)
+        outs["depth_var"].append(r.depth_var * dz * dz)
+        outs["opacity"].append(r.opacity)
+    shapes = {"rgb": (H, W, 3)}
+    return {k: torch.cat(vs).reshape(shapes.get(k, (H, W))).float().numpy() for k, vs in outs.items()}
