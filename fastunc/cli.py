@@ -16,6 +16,10 @@ from . import __version__
 # Stage modules that provide ``register_cli(subparsers)``, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.demo_scene",
+    "fastunc.fit",
+    "fastunc.bench",
+    "fastunc.scr_train",
+    "fastunc.localize",
 )
 
 
