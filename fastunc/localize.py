@@ -38,7 +38,8 @@ import torch
 from tqdm import tqdm
 
 from .geometry import invert_pose, pose_errors
-from .poses import atomic_write_text, write_poses
+from .io import atomic_write_text
+from .poses import write_poses
 from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
 
 __all__ = [
@@ -337,17 +338,24 @@ def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
     return records
 
 
-def run_localize(cfg: LocalizeConfig) -> dict:
+def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
     """Localize the queries of ``cfg.split``; writes the outputs listed in the module docstring.
 
+    Args:
+        cfg: the stage config.
+        frames: already loaded query frames (at the checkpoint's downscale) to reuse across runs;
+            ``None`` loads ``cfg.split`` of ``cfg.scene``.
+
     Returns:
-        the report dict (also written as ``report.json``).
+        the report dict (also written as ``report.json``); ``report["curves"]`` is left out of the file
+        and holds the error arrays ``(t_err_m, r_err_deg)`` for plots.
     """
     torch.set_num_threads(cfg.threads)
     net, ckpt = load_checkpoint(cfg.run)
     if cfg.mode != "all" and not net.evidential:
         raise ValueError(f"{cfg.run}: mode {cfg.mode!r} needs the evidential head; this is an L1 SCRNet (use --mode all)")
-    frames = load_frames(cfg.scene, cfg.split, cfg.every, int(ckpt["train_config"]["downscale"]))
+    if frames is None:
+        frames = load_frames(cfg.scene, cfg.split, cfg.every, int(ckpt["train_config"]["downscale"]))
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / f"localize-{cfg.split}-{cfg.mode}"
     out.mkdir(parents=True, exist_ok=True)
     recs = localize_frames(net, ckpt, frames, cfg)
@@ -382,6 +390,7 @@ def run_localize(cfg: LocalizeConfig) -> dict:
         plot_cdf(out / "cdf.png", {f"{report['loss']}, {cfg.mode}": (t_err, r_err)})
         plot_trajectory(out / "trajectory.png", np.stack([r["c2w_gt"] for r in recs]),
                         np.stack([r["c2w_est"] for r in recs]), ok)
+    report["curves"] = (t_err, r_err)
     log.info("localize %s: median %.1f cm / %.2f°, %.1f %% under 5 cm/5°, RANSAC %.1f ms → %s", cfg.mode,
              summary["median_t_cm"], summary["median_r_deg"], summary["acc_5cm_5deg"], summary["ransac_ms_mean"], out)
     return report

@@ -18,13 +18,12 @@ and line).  :func:`write_poses` writes the shortest float representation that re
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .geometry import ROTATION_TOL, check_pose, quat_to_rotmat, rotmat_to_quat
+from .io import atomic_write_text
 
 __all__ = ["read_poses", "write_poses", "read_pose_matrix", "read_matrix", "unnamed_pose_name"]
 
@@ -116,20 +115,6 @@ def _check_name(name: str) -> str:
     return name
 
 
-def _atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_poses(path, c2w, names=None, fmt: str = "matrix") -> Path:
     """Write camera-to-world poses to a ``poses.txt`` file, atomically.
 
@@ -172,7 +157,7 @@ def write_poses(path, c2w, names=None, fmt: str = "matrix") -> Path:
         if names is not None:
             fields.insert(0, names[i])
         lines.append(" ".join(fields))
-    _atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     log.debug("wrote %d poses to %s (%s)", len(c2w), path, fmt)
     return Path(path)
 

@@ -34,7 +34,8 @@ from tqdm import tqdm
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
-from .poses import atomic_write_text
+from .io import atomic_write_text
+from .scene import load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
 __all__ = [
@@ -161,17 +162,12 @@ def frame_targets(frame, center: np.ndarray, weight: np.ndarray | None = None) -
 
 
 def load_frames(scene: str | Path, split: str, every: int, downscale: int):
-    """Frames of a scene split via :func:`fastunc.scene.load_scene` (ValueError naming the scene)."""
-    from .scene import load_scene
+    """Frames of a scene split via :func:`fastunc.scene.load_scene` (errors name the scene)."""
 
     path = Path(scene)
     if not path.exists():
         raise FileNotFoundError(f"scene not found: {path}")
-    sc = load_scene(path, downscale=downscale, split=split, every=every)
-    frames = sc.frames_of(split) if split in getattr(sc, "splits", {}) else sc.frames
-    if not frames:
-        raise ValueError(f"{path}: no frames in split {split!r} (every={every})")
-    return frames
+    return load_scene(path, downscale=downscale, split=split, every=every).frames
 
 
 def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig) -> list[ViewTargets]:
@@ -184,8 +180,6 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
     ``depth_var > max_depth_var`` or ``opacity < min_opacity`` are ignored; the others weigh
     ``κ = exp(−2 (σ²_c + σ²_z))``.
     """
-    from .scene import load_scene
-
     root = Path(render_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--extra: render folder not found: {root}")
@@ -231,15 +225,6 @@ def _read_unc(path: Path, hw: tuple[int, int], downscale: int) -> dict[str, np.n
     return unc
 
 
-def scene_center(views: list[ViewTargets]) -> np.ndarray:
-    """Midpoint of the 1st and 99th percentile of the views' (absolute) target points, [3]."""
-    pts = np.concatenate([v.coords[::4, ::4][v.weight[::4, ::4] > 0] for v in views])
-    if len(pts) == 0:
-        raise ValueError("no valid depth in the training frames")
-    lo, hi = np.percentile(pts, [1.0, 99.0], axis=0)
-    return ((lo + hi) / 2).astype(np.float64)
-
-
 class SCRDataset:
     """Training samples ``(image, target coords, mask, weight)`` on the output grid, augmented.
 
@@ -277,6 +262,8 @@ class SCRDataset:
             Minv = cv2.invertAffineTransform(M)
             src_x = Minv[0, 0] * xs + Minv[0, 1] * ys + Minv[0, 2]
             src_y = Minv[1, 0] * xs + Minv[1, 1] * ys + Minv[1, 2]
+            # a cell counts only where its source lies within the image (no blending with the border)
+            inside = (src_x >= 0) & (src_x <= W - 1) & (src_y >= 0) & (src_y <= H - 1)
             xs, ys = np.rint(src_x).astype(np.int64), np.rint(src_y).astype(np.int64)
             contrast = rng.uniform(1 - c.aug_contrast, 1 + c.aug_contrast)
             bright = rng.uniform(-c.aug_brightness, c.aug_brightness) * 255.0
@@ -285,7 +272,7 @@ class SCRDataset:
             imgf = np.clip((imgf - mean) * contrast + mean + bright, 0, 255)
         else:
             imgf = img.astype(np.float32)
-        inside = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+            inside = np.ones(xs.shape, bool)
         xs_c, ys_c = np.clip(xs, 0, W - 1), np.clip(ys, 0, H - 1)
         weight = np.where(inside, v.weight[ys_c, xs_c], 0.0).astype(np.float32)
         coords = v.coords[ys_c, xs_c]
@@ -400,10 +387,8 @@ def run_train(cfg: TrainConfig) -> Path:
 
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
     src = resume_ckpt or init_ckpt
-    views = [frame_targets(f, np.zeros(3)) for f in frames]
-    center = np.asarray(src["center"], np.float64) if src else scene_center(views)
-    for v in views:
-        v.coords -= center.astype(np.float32)
+    center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
+    views = [frame_targets(f, center) for f in frames]
     for d in cfg.extra:
         views += load_render_views(d, center, cfg)
     t_data = time.perf_counter() - t0
@@ -416,6 +401,8 @@ def run_train(cfg: TrainConfig) -> Path:
         if init_net.cfg.head != head:
             raise ValueError(f"--init {cfg.init}: checkpoint head {init_net.cfg.head!r} != --loss {cfg.loss!r}")
         net = init_net
+    elif resume_ckpt is not None:  # the run's own architecture, whatever the options say
+        net = SCRNet(NetConfig(**resume_ckpt["net_config"]))
     else:
         net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width))
     net = net.to(memory_format=torch.channels_last).train()
