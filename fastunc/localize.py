@@ -25,7 +25,6 @@ camera centres (:func:`fastunc.geometry.pose_errors`).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import time
@@ -38,7 +37,7 @@ import torch
 from tqdm import tqdm
 
 from .geometry import invert_pose, pose_errors
-from .io import atomic_write_text
+from .io import atomic_write_json, atomic_write_png, atomic_write_text
 from .poses import write_poses
 from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
 
@@ -290,16 +289,8 @@ def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, o
     return _imwrite(path, img)
 
 
-def _imwrite(path: str | Path, img: np.ndarray) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise ValueError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
-    return path
+def _imwrite(path: str | Path, img_bgr: np.ndarray) -> Path:
+    return atomic_write_png(path, img_bgr[..., ::-1])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -384,7 +375,7 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
              f"{r['n_inliers']}\t{r['coord_l1_m']:.4f}\t{1e3 * r['net_s']:.1f}\t{1e3 * r['ransac_s']:.1f}"
              for r in recs]
     atomic_write_text(out / "errors.tsv", "\n".join(rows) + "\n")
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    atomic_write_json(out / "report.json", report)
     atomic_write_text(out / "report.md", _report_md(cfg, report))
     if cfg.plots:
         plot_cdf(out / "cdf.png", {f"{report['loss']}, {cfg.mode}": (t_err, r_err)})
@@ -394,12 +385,6 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
     log.info("localize %s: median %.1f cm / %.2f°, %.1f %% under 5 cm/5°, RANSAC %.1f ms → %s", cfg.mode,
              summary["median_t_cm"], summary["median_r_deg"], summary["acc_5cm_5deg"], summary["ransac_ms_mean"], out)
     return report
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _report_md(cfg: LocalizeConfig, report: dict) -> str:

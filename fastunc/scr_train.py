@@ -12,7 +12,7 @@ Run folder (self-describing)::
     RUN/config.json     the train config (human-readable copy)
     RUN/history.jsonl   one line per logged step (step, loss, median coordinate error, lr, time)
 
-Checkpoints are written atomically (tmp file, then ``os.replace``); ``--resume`` continues a run,
+Every file is written atomically (:mod:`fastunc.io`); ``--resume`` continues a run,
 ``--init CKPT`` finetunes from another run's weights (keeping its scene centre).
 """
 
@@ -22,7 +22,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ from tqdm import tqdm
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
-from .io import atomic_write_text
+from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png
 from .scene import load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
@@ -297,12 +296,8 @@ class SCRDataset:
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:
-    """Atomic ``torch.save`` (tmp file in the same folder, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    """Atomic ``torch.save`` (:func:`fastunc.io.atomic_torch_save`)."""
+    atomic_torch_save(path, payload)
 
 
 def _ckpt_path(run: str | Path) -> Path:
@@ -417,7 +412,7 @@ def run_train(cfg: TrainConfig) -> Path:
         log.info("resume: %s at step %d", ckpt_file, step)
 
     run.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run / "config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+    atomic_write_json(run / "config.json", asdict(cfg))
     ds = SCRDataset(views, cfg)
     budget = cfg.minutes * 60.0
 
@@ -497,10 +492,10 @@ def predict_frame(net: SCRNet, rgb: np.ndarray, center) -> dict[str, np.ndarray]
 
 
 def uncertainty_preview(unc_hw3: np.ndarray, lo: float, hi: float, scale: int = STRIDE) -> np.ndarray:
-    """Inferno BGR preview of the mean-over-xyz uncertainty on a log scale between ``lo`` and ``hi``."""
+    """Inferno RGB preview of the mean-over-xyz uncertainty on a log scale between ``lo`` and ``hi``."""
     u = np.log10(np.maximum(unc_hw3.mean(-1), 1e-12))
     u8 = np.clip((u - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
-    img = cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO)
+    img = cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO)[..., ::-1]
     return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
@@ -515,16 +510,14 @@ def run_predict(cfg: PredictConfig) -> Path:
     preds = []
     for fr in tqdm(frames, desc="scr predict", unit="frame", dynamic_ncols=True):
         res = predict_frame(net, fr.rgb, ckpt["center"])
-        tmp = out / f"{fr.name}.scr.tmp.npz"
-        np.savez_compressed(tmp, **res)
-        os.replace(tmp, out / f"{fr.name}.scr.npz")
+        atomic_save_npz(out / f"{fr.name}.scr.npz", **res)
         preds.append((fr.name, res))
     if cfg.previews and net.evidential:
         for key in ("epistemic", "aleatoric"):
             logs = np.log10(np.maximum(np.concatenate([r[key].mean(-1).ravel() for _, r in preds]), 1e-12))
             lo, hi = np.percentile(logs, [1, 99])
             for name, r in preds:
-                cv2.imwrite(str(out / f"{name}.{key}.png"), uncertainty_preview(r[key], lo, hi))
+                atomic_write_png(out / f"{name}.{key}.png", uncertainty_preview(r[key], lo, hi))
     log.info("predict: %d frames → %s", len(preds), out)
     return out
 
