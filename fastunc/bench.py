@@ -148,14 +148,16 @@ def bench_train_step(repeats: int, gen: torch.Generator, n_rays: int = 4096, bac
     plus the Adam update."""
     from .unerf import render_rays
 
+    from .fit import FitConfig, make_optimizer
+
     model, grid, o, d, t_wall, march = _box_room(gen, n_rays)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2, eps=1e-15)
+    opt = make_optimizer(model, FitConfig(backend=backend))
     target = torch.rand(n_rays, 3, generator=gen)
     stats = {}
 
     def step():
         jit = torch.rand(n_rays, generator=gen) * 0.999
-        out = render_rays(model, grid, o, d, march, jitter=jit, guide_t=t_wall, backend=backend)
+        out = render_rays(model, grid, o, d, march, jitter=jit, guide_t=t_wall, prune=False, backend=backend)
         loss = ((out.color - target) ** 2).mean() + ((out.depth - t_wall) ** 2 / (out.depth_var + 1e-4)).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

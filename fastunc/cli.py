@@ -17,6 +17,7 @@ from . import __version__
 COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.demo_scene",
     "fastunc.fit",
+    "fastunc.nerf_eval",
     "fastunc.bench",
     "fastunc.scr_train",
     "fastunc.localize",

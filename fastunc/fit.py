@@ -32,7 +32,7 @@ import torch
 from tqdm import tqdm
 
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json
-from .kernels import OccupancyGrid
+from .kernels import FusedAdam, OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .scene import Frame, load_scene, scene_bounds
 from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, render_rays
@@ -73,6 +73,7 @@ class FitConfig:
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-5  # added to the rendered depth variance in the loss (m^2)
+    train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
     grid_update_every: int = 200  # refresh period (steps); 0 = never
@@ -223,11 +224,14 @@ def _lr_factor(it: int, cfg: FitConfig) -> float:
     return cfg.lr_final_factor + (1 - cfg.lr_final_factor) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
 
 
-def _make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Adam:
+def make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Optimizer:
+    """Adam over the hash table (no weight decay) and the MLPs: the fused Taichi Adam with the
+    taichi backend, ``torch.optim.Adam`` (same arithmetic) with the torch backend."""
     mlp = [p for n, p in model.named_parameters() if n != "table"]
-    return torch.optim.Adam([{"params": [model.table], "weight_decay": 0.0},
-                             {"params": mlp, "weight_decay": cfg.weight_decay_mlp}],
-                            lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
+    groups = [{"params": [model.table], "weight_decay": 0.0},
+              {"params": mlp, "weight_decay": cfg.weight_decay_mlp}]
+    cls = FusedAdam if cfg.backend == "taichi" else torch.optim.Adam
+    return cls(groups, lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
 
 
 def _gen(seed: int, it: int, stream: int) -> torch.Generator:
@@ -352,7 +356,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
     prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()
-    opt = _make_optimizer(model, cfg)
+    opt = make_optimizer(model, cfg)
     if resume:
         opt.load_state_dict(ck["optimizer"])
     preview = _Preview(cfg, scene_path)
@@ -380,7 +384,8 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True) -> dict:
         f = _lr_factor(it, cfg)
         for pg in opt.param_groups:
             pg["lr"] = cfg.lr * f
-        out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, backend=cfg.backend)
+        out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, prune=cfg.train_prune,
+                            backend=cfg.backend)
         loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg)
         if not math.isfinite(stats["loss"]):
             bar.close()

@@ -26,7 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import HashGridConfig, OccupancyGrid, composite, hash_encode, march_rays
+from .kernels import (HashGridConfig, OccupancyGrid, composite, hash_encode, march_rays, transmittance_cutoff,
+                      truncate_samples)
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,7 @@ class FieldConfig:
     color_hidden: int = 64  # color MLP width
     sh_degree: int = 4  # spherical-harmonics degree of the view-direction encoding (deg**2 dims)
     svar_floor: float = 1e-4  # floor of the per-sample color variance
-    bf16: str = "auto"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
+    bf16: str = "off"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
 
     @property
     def grid(self) -> HashGridConfig:
@@ -201,18 +202,32 @@ def render_rays(
     *,
     jitter: torch.Tensor | None = None,  # [R]
     guide_t: torch.Tensor | None = None,  # [R], <= 0 where no measured depth
+    prune: bool = True,
     backend: str = "taichi",
 ) -> RayBundleOutput:
     """March, evaluate the field and composite a batch of rays.
 
     Differentiable w.r.t. the model parameters (the marcher is not). ``guide_t`` enables
-    depth-guided sampling (training with measured depth).
+    depth-guided sampling (training with measured depth) and ends those rays just behind the
+    measured surface. ``prune`` evaluates density first (no gradient) and drops the samples behind
+    each ray's early termination, so colour and gradients are computed only where they matter.
     """
+    far = march.far
+    if guide_t is not None:
+        # nothing behind a measured surface is observed: stop there (plus the guide interval)
+        far = torch.where(guide_t > 0, guide_t + 2.0 * march.guide_k * march.guide_std, torch.full_like(guide_t, far))
+        far = far.clamp(max=march.far).contiguous()
     samples = march_rays(
-        origins, dirs, grid, near=march.near, far=march.far, step=march.step, max_samples=march.max_samples,
+        origins, dirs, grid, near=march.near, far=far, step=march.step, max_samples=march.max_samples,
         jitter=jitter, guide_t=guide_t, guide_std=march.guide_std, guide_k=march.guide_k,
         guide_step=march.guide_step if guide_t is not None else None, backend=backend,
     )
+    if prune and samples.n_samples:
+        # density-only pass without gradients: drop samples behind each ray's termination
+        with torch.no_grad():
+            sig = model.density(samples.positions, backend)
+        keep = transmittance_cutoff(sig.contiguous(), samples.deltas, samples.packed_info, t_thresh=march.t_thresh)
+        samples = truncate_samples(samples, keep)
     ray_sh = sh_encode(dirs, model.cfg.sh_degree)  # per ray, gathered per sample
     sigma, rgb, svar = model(samples.positions, ray_sh[samples.ray_indices.long()], backend=backend)
     C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,

@@ -35,11 +35,13 @@ Differentiable w.r.t. ``sigmas``, ``rgbs`` and ``svars``; ``t`` and ``deltas`` a
 
 import functools  # no `from __future__ import annotations`: Taichi reads real annotations
 
+import math
+
 import torch
 
 from .runtime import check_backend, check_packed_info, check_tensor, init_taichi, kernel_device
 
-__all__ = ["composite", "composite_torch"]
+__all__ = ["composite", "composite_torch", "transmittance_cutoff"]
 
 DEFAULT_T_THRESH = 1e-4
 
@@ -295,3 +297,43 @@ class _Composite(torch.autograd.Function):
             bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, n_used, *g,
                 v_sigmas, v_rgbs, v_svars)
         return v_sigmas, v_rgbs, v_svars, None, None, None, None
+
+
+@torch.no_grad()
+def transmittance_cutoff(
+    sigmas: torch.Tensor,  # [S]
+    deltas: torch.Tensor,  # [S]
+    packed_info: torch.Tensor,  # [R, 2] int32
+    *,
+    t_thresh: float = DEFAULT_T_THRESH,
+) -> torch.Tensor:
+    """[R] number of leading samples of each ray whose incoming transmittance is >= ``t_thresh``:
+    the samples :func:`composite` would use (in float64, so a sample right at the threshold may
+    differ from the float32 kernel's choice; its weight is below ``t_thresh``). Not differentiable.
+    Use it to drop the samples behind a ray's termination before evaluating colour."""
+    check_tensor("sigmas", sigmas, dtype=(torch.float32, torch.float64), ndim=1)
+    check_tensor("deltas", deltas, dtype=sigmas.dtype, shape=sigmas.shape)
+    check_tensor("packed_info", packed_info, dtype=torch.int32, shape=(None, 2))
+    check_packed_info(packed_info, sigmas.shape[0])
+    info = packed_info.long()
+    n = sigmas.shape[0]
+    if n == 0:
+        return torch.zeros(info.shape[0], dtype=torch.int64)
+    tau = sigmas.double() * deltas.double()
+    cum = torch.cumsum(tau, 0)
+    excl = cum - tau  # sum over all earlier packed samples
+    ray = torch.repeat_interleave(torch.arange(info.shape[0]), info[:, 1])
+    starts = info[:, 0]
+    # samples are packed ray after ray: subtract each ray's base at its start
+    base = torch.where(info[:, 1] > 0, excl[starts.clamp(max=n - 1)], torch.zeros_like(starts, dtype=excl.dtype))
+    max_tau = -math.log(max(t_thresh, 1e-300))
+    alive = (excl[_packed_positions(info)] - base[ray]) <= max_tau
+    return torch.zeros(info.shape[0], dtype=torch.int64).index_add_(0, ray, alive.long())
+
+
+def _packed_positions(info: torch.Tensor) -> torch.Tensor:
+    """Packed index of every sample that belongs to a ray, ray after ray, in order."""
+    counts = info[:, 1]
+    total = int(counts.sum())
+    first = torch.repeat_interleave(info[:, 0] - (torch.cumsum(counts, 0) - counts), counts)
+    return first + torch.arange(total)

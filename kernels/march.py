@@ -29,7 +29,7 @@ import torch
 
 from .runtime import check_backend, check_tensor, init_taichi, kernel_device
 
-__all__ = ["OccupancyGrid", "PackedSamples", "march_rays", "march_rays_torch"]
+__all__ = ["OccupancyGrid", "PackedSamples", "march_rays", "march_rays_torch", "truncate_samples"]
 
 
 @dataclass
@@ -409,3 +409,26 @@ def march_rays_torch(
     positions = origins[rr] + tt[:, None] * dirs[rr]
     return PackedSamples(packed_info, rr.to(torch.int32), tt.contiguous(), dd.contiguous(), positions,
                          dirs[rr].contiguous())
+
+
+def truncate_samples(samples: PackedSamples, keep: torch.Tensor) -> PackedSamples:
+    """Keep the first ``keep[r]`` samples of every ray r (clamped to its count) and repack.
+
+    Args:
+        samples: packed samples of R rays.
+        keep: [R] integer counts.
+    """
+    info = samples.packed_info.long()
+    n_rays = info.shape[0]
+    check_tensor("keep", keep, shape=(n_rays,))
+    if samples.n_samples == 0:
+        return samples
+    count = torch.minimum(info[:, 1], keep.long().clamp(min=0))
+    r = samples.ray_indices.long()
+    local = torch.arange(samples.n_samples, device=r.device) - info[r, 0]
+    mask = local < count[r]
+    starts = torch.cumsum(count, 0) - count
+    packed_info = torch.stack([starts, count], 1).to(torch.int32).contiguous()
+    return PackedSamples(packed_info, samples.ray_indices[mask].contiguous(), samples.t[mask].contiguous(),
+                         samples.deltas[mask].contiguous(), samples.positions[mask].contiguous(),
+                         samples.dirs[mask].contiguous())

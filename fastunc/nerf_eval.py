@@ -1,0 +1,141 @@
+"""``fastunc eval RUN``: held-out quality of a U-NeRF fit and of its uncertainty.
+
+Per held-out frame the model renders RGB, colour variance, z-depth and depth variance. We report
+mean per-frame PSNR, depth MAE / RMSE over valid pixels, and for colour and depth the AUSE of
+the predicted variance (:mod:`fastunc.metrics`; per frame, then averaged) next to the AUSE of
+a random ordering, plus the Spearman correlation of uncertainty and error over all pixels.
+Colour error per pixel = mean over RGB of the squared error; depth error = squared z error.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .fit import load_run, preview_panel
+from .io import atomic_write_json, atomic_write_png
+from .metrics import ause, psnr, spearman
+from .scene import load_scene
+from .unerf import render_image
+from .viz import hstack_panels, plot_curves
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EvalConfig", "evaluate"]
+
+
+@dataclass
+class EvalConfig:
+    run: str  # fit run folder
+    split: str = "test"  # held-out split of the run's scene
+    max_frames: int = 50  # evenly spaced subset of the split (0 = all)
+    ause_steps: int = 100  # sparsification fractions
+    json: str | None = None  # output JSON (default RUN/eval/eval_<split>.json)
+    seed: int = 0  # random-ordering baseline
+
+
+def _pick(n: int, k: int) -> list[int]:
+    if k <= 0 or n <= k:
+        return list(range(n))
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
+    """Evaluate a fit run on a held-out split; writes JSON and a sparsification plot."""
+    model, grid, fcfg, ck = load_run(cfg.run)
+    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, split=cfg.split)
+    frames = scene.frames_of(cfg.split) if cfg.split in scene.splits else scene.frames
+    frames = [frames[i] for i in _pick(len(frames), cfg.max_frames)]
+    rng = np.random.default_rng(cfg.seed)
+    per = {k: [] for k in ("psnr", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
+    curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
+    pool = {k: [] for k in ("ce", "cv", "de", "dv")}
+    abs_err, sq_err = [], []
+    out_dir = Path(cfg.run) / "eval"
+    t0 = time.perf_counter()
+    for i, f in enumerate(tqdm(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
+        H, W = f.hw
+        r = render_image(model, grid, fcfg.march, f.K, f.c2w, H, W, backend=fcfg.backend)
+        gt = f.rgb.astype(np.float32) / 255.0
+        per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
+        ce = ((r["rgb"] - gt) ** 2).mean(-1).ravel()
+        cv = r["color_var"].ravel()
+        a = ause(ce, cv, cfg.ause_steps)
+        per["ause_color"].append(a["ause"])
+        per["ause_color_random"].append(ause(ce, rng.random(ce.size), cfg.ause_steps)["ause"])
+        curves["color"].append(a["curve"])
+        curves["color_oracle"].append(a["oracle"])
+        valid = f.valid.ravel()
+        de = ((r["depth"].ravel() - f.depth.ravel()) ** 2)[valid]
+        dv = r["depth_var"].ravel()[valid]
+        abs_err.append(np.sqrt(de))
+        sq_err.append(de)
+        if de.size:
+            a = ause(de, dv, cfg.ause_steps)
+            per["ause_depth"].append(a["ause"])
+            per["ause_depth_random"].append(ause(de, rng.random(de.size), cfg.ause_steps)["ause"])
+            curves["depth"].append(a["curve"])
+            curves["depth_oracle"].append(a["oracle"])
+        sub = rng.random(ce.size) < min(1.0, 20000 / ce.size)
+        pool["ce"].append(ce[sub]); pool["cv"].append(cv[sub])
+        subd = rng.random(de.size) < min(1.0, 20000 / max(de.size, 1))
+        pool["de"].append(de[subd]); pool["dv"].append(dv[subd])
+        if i == 0:
+            d = f.depth[f.valid]
+            atomic_write_png(out_dir / f"{cfg.split}_first_frame.png",
+                             preview_panel(r, f, (float(d.min()), float(d.max())) if d.size else (0.0, 5.0)))
+    seconds = time.perf_counter() - t0
+    abs_all = np.concatenate(abs_err)
+    res = {
+        "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
+        "psnr": float(np.mean(per["psnr"])),
+        "depth_mae_m": float(abs_all.mean()) if abs_all.size else float("nan"),
+        "depth_rmse_m": float(np.sqrt(np.concatenate(sq_err).mean())) if abs_all.size else float("nan"),
+        **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k != "psnr"},
+        "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
+        "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
+        "train_seconds": float(ck.get("train_seconds", float("nan"))),
+        "eval_seconds": seconds,
+        "per_frame_psnr": [float(x) for x in per["psnr"]],
+        "frames": [f.name for f in frames],
+    }
+    fr = np.arange(cfg.ause_steps) / cfg.ause_steps
+    plots = []
+    for kind in ("color", "depth"):
+        if curves[kind]:
+            c, o = np.mean(curves[kind], 0), np.mean(curves[f"{kind}_oracle"], 0)
+            plots.append((f"{kind}", plot_curves(
+                [("by predicted variance", fr, c, (220, 60, 30)), ("oracle (true error)", fr, o, (30, 120, 220)),
+                 ("random", fr, np.ones_like(fr), (120, 120, 120))],
+                title=f"{kind} sparsification, AUSE {res[f'ause_{kind}']:.3f} (random {res[f'ause_{kind}_random']:.3f})",
+                xlabel="fraction of pixels removed", ylabel="normalised RMSE", ylim=(0.0, 1.2))))
+    if plots:
+        atomic_write_png(out_dir / f"sparsification_{cfg.split}.png", hstack_panels(plots))
+    json_path = Path(cfg.json) if cfg.json else out_dir / f"eval_{cfg.split}.json"
+    atomic_write_json(json_path, res)
+    res["json"] = str(json_path)
+    return res
+
+
+def _cli(args) -> int:
+    res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json))
+    print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB, depth MAE "
+          f"{100 * res['depth_mae_m']:.2f} cm, RMSE {100 * res['depth_rmse_m']:.2f} cm")
+    print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "
+          f"depth {res['ause_depth']:.3f} (random {res['ause_depth_random']:.3f}); Spearman color "
+          f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("eval", help="held-out PSNR, depth error and uncertainty quality (AUSE) of a fit run")
+    p.add_argument("run", help="fit run folder")
+    p.add_argument("--split", default="test", help="held-out split (default test)")
+    p.add_argument("--max-frames", type=int, default=50, help="evenly spaced subset (0 = all; default 50)")
+    p.add_argument("--json", help="output JSON (default RUN/eval/eval_<split>.json)")
+    p.set_defaults(func=_cli)
