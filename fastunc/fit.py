@@ -206,7 +206,7 @@ def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig) ->
     else:
         l_depth = torch.zeros((), dtype=l_color.dtype)
     loss = l_color + cfg.lambda_depth * l_depth
-    mse = float(se.mean())
+    mse = float(se.detach().mean())
     stats = {"loss": float(loss), "l_color": float(l_color), "l_depth": float(l_depth),
              "psnr": -10.0 * math.log10(max(mse, 1e-12)),
              "depth_mae_m": float((out.depth[valid] - t_gt[valid]).abs().mean()) if bool(valid.any()) else float("nan")}
@@ -314,8 +314,11 @@ class _Preview:
 # training
 
 
-def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True) -> dict:
+def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=None) -> dict:
     """Train U-NeRF per ``cfg``; returns the summary written to ``metrics.json``.
+
+    ``on_step(iteration, stats)``, if given, is called after every optimisation step (progress
+    reporting; raising from it stops training with the last checkpoint kept).
 
     Raises:
         TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
@@ -397,6 +400,8 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True) -> dict:
         opt.step()
         rays_done += cfg.batch_rays
         bar.update(1)
+        if on_step is not None:
+            on_step(it + 1, stats)
         if (it + 1) % 10 == 0 or it + 1 == cfg.iters:
             now = time.perf_counter()
             rps = rays_done / max(now - t_window, 1e-9)

@@ -1,0 +1,125 @@
+"""U-NeRF fitting on a tiny demo scene: learning, exact resume, divergence, eval, bad run folders."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fastunc.demo_scene import make_demo_scene
+from fastunc.fit import FitConfig, TrainingDiverged, fit, load_run, read_config_file
+from fastunc.metrics import psnr
+from fastunc.nerf_eval import EvalConfig, evaluate
+from fastunc.scene import load_scene
+from fastunc.unerf import FieldConfig, MarchConfig, render_image
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    return make_demo_scene(tmp_path_factory.mktemp("scene") / "demo", width=40, height=30, n_train=16, n_test=3,
+                           supersample=1)
+
+
+def tiny_cfg(scene, out, **kw):
+    field = FieldConfig(n_levels=8, log2_table_size=14, base_resolution=8, finest_resolution=128, hidden=32,
+                        color_hidden=32)
+    march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128)
+    base = dict(scene=str(scene), out=str(out), iters=60, batch_rays=1024, grid_resolution=48, grid_warmup=30,
+                grid_update_every=20, ckpt_every=20, log_every=10, field=field, march=march)
+    base.update(kw)
+    return FitConfig(**base)
+
+
+def frame_psnr(run, scene):
+    model, grid, cfg, _ = load_run(run)
+    f = load_scene(scene, split="train").frames[0]
+    r = render_image(model, grid, cfg.march, f.K, f.c2w, *f.hw)
+    return psnr(np.clip(r["rgb"], 0, 1), f.rgb / 255.0)
+
+
+def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
+    out = tmp_path / "run"
+    fit(tiny_cfg(tiny_scene, out, iters=1), progress=False)
+    before = frame_psnr(out, tiny_scene)
+    summary = fit(tiny_cfg(tiny_scene, out, iters=120), progress=False)
+    after = frame_psnr(out, tiny_scene)
+    assert after > before + 6.0, (before, after)
+    for name in ("config.json", "checkpoint.pt", "metrics.json", "preview/final.png"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["iters"] == 120 and len(m["history"]) == 12 and summary["train_seconds"] > 0
+    res = evaluate(EvalConfig(run=str(out), split="test"), progress=False)
+    for k in ("psnr", "depth_mae_m", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random",
+              "train_seconds"):
+        assert np.isfinite(res[k]), k
+    assert (out / "eval" / "sparsification_test.png").is_file()
+    assert json.loads((out / "eval" / "eval_test.json").read_text())["n_frames"] == 3
+
+
+def test_resume_ends_where_an_uninterrupted_run_ends(tiny_scene, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    fit(tiny_cfg(tiny_scene, a, iters=50), progress=False)
+
+    def interrupt(it, stats):
+        if it == 25:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(tiny_cfg(tiny_scene, b, iters=50), progress=False, on_step=interrupt)
+    assert torch.load(b / "checkpoint.pt", weights_only=False)["iteration"] == 20
+    fit(tiny_cfg(tiny_scene, b, iters=50), resume=True, progress=False)
+    ma, _, _, ca = load_run(a)
+    mb, _, _, cb = load_run(b)
+    assert ca["iteration"] == cb["iteration"] == 50
+    for (n, p), (_, q) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.equal(p, q), n
+    assert torch.equal(ca["grid"]["occupied"], cb["grid"]["occupied"])
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_scene, tmp_path, monkeypatch):
+    import fastunc.fit as fitmod
+
+    real = fitmod.unerf_loss
+    calls = {"n": 0}
+
+    def poisoned(out, rgb, t, cfg):
+        calls["n"] += 1
+        loss, stats = real(out, rgb, t, cfg)
+        if calls["n"] > 30:
+            stats["loss"] = float("nan")
+            loss = loss * float("nan")
+        return loss, stats
+
+    monkeypatch.setattr(fitmod, "unerf_loss", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match="iteration 30"):
+        fit(tiny_cfg(tiny_scene, out, iters=60), progress=False)
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ck["iteration"] == 20
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+def test_bad_run_folders_and_configs(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such run folder"):
+        load_run(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="not a fit run"):
+        evaluate(EvalConfig(run=str(tmp_path / "empty")), progress=False)
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="unreadable checkpoint"):
+        load_run(tmp_path / "broken")
+    with pytest.raises(ValueError, match="unknown option 'itres'"):
+        FitConfig.from_dict({"itres": 3})
+    with pytest.raises(ValueError, match="unknown option"):
+        FitConfig.from_dict({"march": {"stepp": 0.1}})
+    with pytest.raises(ValueError, match="zeta"):
+        FitConfig(zeta=2.0).validate()
+    bad = tmp_path / "c.json"
+    bad.write_text("{\n  \"iters\": 3,\n}")
+    with pytest.raises(ValueError, match="c.json:3"):
+        read_config_file(bad)
+    toml = tmp_path / "c.toml"
+    toml.write_text("iters = 7\n[march]\nstep = 0.02\n")
+    cfg = FitConfig.from_dict(read_config_file(toml))
+    assert cfg.iters == 7 and cfg.march.step == 0.02
