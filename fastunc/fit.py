@@ -4,7 +4,7 @@ Loss per ray (rays drawn uniformly over all pixels of all training images)::
 
     V_c = color_var + color_var_floor,   V_z = depth_var + depth_var_floor
     L_color = sg(V_c ** zeta) * mean_rgb( (C - C_gt)^2 / V_c + log V_c )     (beta-NLL, zeta in [0, 1])
-    L_depth = (t - t_gt)^2 / V_z + log V_z              (valid-depth pixels only; t along the ray)
+    L_depth = sg(V_z ** zeta_depth) * ( (t - t_gt)^2 / V_z + log V_z )   (valid-depth pixels; t along the ray)
     L = mean(L_color) + lambda_depth * mean_valid(L_depth)
 
 The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
@@ -69,10 +69,11 @@ class FitConfig:
     warmup_iters: int = 50  # linear learning-rate warm-up
     adam_eps: float = 1e-15  # hash grids need a tiny epsilon (rare table rows)
     weight_decay_mlp: float = 1e-6
-    zeta: float = 0.5  # beta-NLL exponent (0 = plain NLL, 1 = MSE-like)
+    zeta: float = 0.5  # beta-NLL exponent of the colour term (0 = plain NLL, 1 = MSE-like)
+    zeta_depth: float = 0.5  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
-    depth_var_floor: float = 1e-5  # added to the rendered depth variance in the loss (m^2)
+    depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
     train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
@@ -89,8 +90,9 @@ class FitConfig:
 
     def validate(self) -> "FitConfig":
         check_backend(self.backend)
-        if not 0.0 <= self.zeta <= 1.0:
-            raise ValueError(f"zeta must be in [0, 1], got {self.zeta}")
+        for name in ("zeta", "zeta_depth"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -202,7 +204,8 @@ def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig) ->
     valid = t_gt > 0
     if bool(valid.any()) and cfg.lambda_depth > 0:
         vz = out.depth_var[valid] + cfg.depth_var_floor
-        l_depth = ((out.depth[valid] - t_gt[valid]) ** 2 / vz + torch.log(vz)).mean()
+        wz = vz.detach() ** cfg.zeta_depth if cfg.zeta_depth > 0 else torch.ones_like(vz)
+        l_depth = (wz * ((out.depth[valid] - t_gt[valid]) ** 2 / vz + torch.log(vz))).mean()
     else:
         l_depth = torch.zeros((), dtype=l_color.dtype)
     loss = l_color + cfg.lambda_depth * l_depth

@@ -74,9 +74,9 @@ class MarchConfig:
     far: float = 20.0  # farthest sample (the AABB clips further)
     step: float = 0.01  # marching step outside the depth-guide interval
     max_samples: int = 256  # cap per ray
-    guide_k: float = 3.0  # depth-guided interval: measured depth +- k * std
-    guide_std: float = 0.02  # std of the measured depth (m)
-    guide_step: float = 0.004  # marching step inside the guide interval
+    guide_k: float = 2.5  # depth-guided interval: measured depth +- k * std
+    guide_std: float = 0.015  # std of the measured depth (m)
+    guide_step: float = 0.005  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
 
 

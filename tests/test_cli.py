@@ -1,0 +1,45 @@
+"""The command line: version, help of every command, clear errors; the public kernel API."""
+
+import subprocess
+import sys
+
+import pytest
+
+import fastunc
+from fastunc.cli import COMMAND_MODULES, build_parser, main
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and fastunc.__version__ in capsys.readouterr().out
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    for cmd in ("fit", "eval", "demo-scene", "bench-kernels"):
+        assert cmd in out
+
+
+def test_every_command_has_help():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    assert len(sub.choices) >= len(COMMAND_MODULES)
+    for name, p in sub.choices.items():
+        assert p.format_help().startswith("usage: fastunc " + name)
+
+
+def test_errors_are_clear_and_exit_2(tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert "fastunc: error:" in err and "nope" in err
+
+
+def test_console_script_runs():
+    r = subprocess.run([sys.executable, "-m", "fastunc.cli", "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.startswith("fastunc ")
+
+
+def test_kernel_public_api():
+    import fastunc.kernels as k
+
+    for name in k.__all__:
+        assert hasattr(k, name), name
