@@ -7,15 +7,12 @@ on the threads :func:`fastunc.kernels.runtime.num_threads` allows.
 
 from __future__ import annotations
 
-import json
-import os
 import platform
 import time
 from dataclasses import dataclass
-from pathlib import Path
-
 import torch
 
+from .io import atomic_write_json
 from .kernels import HashGridConfig, OccupancyGrid, composite, composite_torch, hash_encode, hash_encode_torch
 from .kernels.runtime import init_taichi, num_threads
 
@@ -243,25 +240,22 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-def write_json_atomic(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+def add_arguments(p) -> None:
+    p.add_argument("--quick", action="store_true", help="2^18 samples only (under 45 s)")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON")
 
 
-def _cli(args) -> int:
+def run_cli(args) -> int:
+    """Run, print the table, optionally write JSON (``fastunc bench-kernels`` and the script)."""
     res = run_kernel_bench(KernelBenchConfig(quick=args.quick), progress=lambda m: print(m, flush=True))
     print(format_table(res))
     if args.json:
-        write_json_atomic(args.json, res)
+        atomic_write_json(args.json, res)
         print(f"wrote {args.json}")
     return 0
 
 
 def register_cli(sub) -> None:
     p = sub.add_parser("bench-kernels", help="benchmark the Taichi kernels against their PyTorch twins")
-    p.add_argument("--quick", action="store_true", help="2^18 samples only (under 45 s)")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    p.set_defaults(func=_cli)
+    add_arguments(p)
+    p.set_defaults(func=run_cli)

@@ -213,7 +213,9 @@ def _kernels(dtype: torch.dtype, n_features: int):
 
     @ti.kernel
     def fwd(x: arr2, table: arr2, aabb: arr1, levels: iarr2, out: arr2):
-        for i, l in ti.ndrange(x.shape[0], levels.shape[0]):
+        # level-major order: a thread sweeps consecutive (ray-coherent) points within one level, so
+        # that level's table rows stay in cache (point-major order measured ~1.9x slower on CPU)
+        for l, i in ti.ndrange(levels.shape[0], x.shape[0]):
             res = levels[l, 0]
             size = levels[l, 1]
             off = levels[l, 2]
