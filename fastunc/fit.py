@@ -210,9 +210,9 @@ def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig) ->
         l_depth = torch.zeros((), dtype=l_color.dtype)
     loss = l_color + cfg.lambda_depth * l_depth
     mse = float(se.detach().mean())
-    stats = {"loss": float(loss), "l_color": float(l_color), "l_depth": float(l_depth),
+    stats = {"loss": float(loss.detach()), "l_color": float(l_color.detach()), "l_depth": float(l_depth.detach()),
              "psnr": -10.0 * math.log10(max(mse, 1e-12)),
-             "depth_mae_m": float((out.depth[valid] - t_gt[valid]).abs().mean()) if bool(valid.any()) else float("nan")}
+             "depth_mae_m": float((out.depth.detach()[valid] - t_gt[valid]).abs().mean()) if bool(valid.any()) else float("nan")}
     return loss, stats
 
 

@@ -22,7 +22,9 @@ Backward (hand-written), with ``g_i = dL/dw_i`` taking all ``w`` as independent:
     dL/dsigma_k = delta_k * ( T_{k+1} g_k - sum_{i>k} w_i g_i )
     dL/dc_i = w_i dL/dC,        dL/ds_i = w_i^2 dL/dV_c
 
-The suffix sum runs in a reverse loop (a "total minus prefix" form cancels badly in fp32).
+The suffix sum runs in a reverse loop (a "total minus prefix" form cancels badly in fp32). The
+forward stores each used sample's ``T_i`` and ``w_i``; the backward reads them (``T_{k+1} =
+T_k - w_k``) instead of re-evaluating ``exp``.
 
 Why not Taichi autodiff: ``kernel.grad`` gives silently wrong gradients or crashes on CPU for
 loops that carry a local across a dynamic inner loop (taichi issues #8356, #8027) -- exactly
@@ -165,7 +167,7 @@ def _kernels(dtype: torch.dtype):
         sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
         t_thresh: real,
         color: arr2, color_var: arr1, depth: arr1, depth_var: arr1, opacity: arr1,
-        trans_out: arr1, n_used: iarr1,
+        trans_out: arr1, w_out: arr1, n_used: iarr1,
     ):
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
@@ -185,6 +187,7 @@ def _kernels(dtype: torch.dtype):
                 e = ti.exp(-sigmas[i] * deltas[i])
                 w = T * (1.0 - e)
                 trans_out[i] = T
+                w_out[i] = w
                 o += w
                 cr += w * rgbs[i, 0]
                 cg += w * rgbs[i, 1]
@@ -196,8 +199,7 @@ def _kernels(dtype: torch.dtype):
             vz = ti.cast(0.0, real)
             for k in range(used):  # second pass: centred sum avoids E[t^2] - z^2 cancellation
                 i = start + k
-                w = trans_out[i] * (1.0 - ti.exp(-sigmas[i] * deltas[i]))
-                vz += w * (t[i] - z) * (t[i] - z)
+                vz += w_out[i] * (t[i] - z) * (t[i] - z)
             color[r, 0] = cr
             color[r, 1] = cg
             color[r, 2] = cb
@@ -210,7 +212,7 @@ def _kernels(dtype: torch.dtype):
     @ti.kernel
     def bwd(
         sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
-        depth: arr1, opacity: arr1, trans_in: arr1, n_used: iarr1,
+        depth: arr1, opacity: arr1, trans_in: arr1, w_in: arr1, n_used: iarr1,
         g_color: arr2, g_color_var: arr1, g_depth: arr1, g_depth_var: arr1, g_opacity: arr1,
         v_sigmas: arr1, v_rgbs: arr2, v_svars: arr1,
     ):
@@ -231,10 +233,8 @@ def _kernels(dtype: torch.dtype):
             for kk in range(used):
                 k = used - 1 - kk
                 i = start + k
-                tau = sigmas[i] * deltas[i]
-                e = ti.exp(-tau)
                 T = trans_in[i]
-                w = T * (1.0 - e)
+                w = w_in[i]
                 ti_ = t[i]
                 g = (
                     gcr * rgbs[i, 0] + gcg * rgbs[i, 1] + gcb * rgbs[i, 2]
@@ -243,7 +243,7 @@ def _kernels(dtype: torch.dtype):
                     + go
                     + gvz * ((ti_ - z) * (ti_ - z) - 2.0 * ti_ * z * (1.0 - o))
                 )
-                v_sigmas[i] = deltas[i] * (T * e * g - suffix)
+                v_sigmas[i] = deltas[i] * ((T - w) * g - suffix)  # T_{k+1} = T_k (1 - alpha_k) = T_k - w_k
                 suffix += w * g
                 v_rgbs[i, 0] = w * gcr
                 v_rgbs[i, 1] = w * gcg
@@ -272,17 +272,18 @@ class _Composite(torch.autograd.Function):
         depth_var = torch.zeros(n_rays, **kw)
         opacity = torch.zeros(n_rays, **kw)
         trans = torch.zeros_like(sigmas)
+        weights = torch.zeros_like(sigmas)
         n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
         s, c, v = sigmas.detach(), rgbs.detach(), svars.detach()
         if n_rays > 0:
             fwd(s, c, v, t, deltas, packed_info, t_thresh,
-                color, color_var, depth, depth_var, opacity, trans, n_used)
-        ctx.save_for_backward(s, c, v, t, deltas, packed_info, depth, opacity, trans, n_used)
+                color, color_var, depth, depth_var, opacity, trans, weights, n_used)
+        ctx.save_for_backward(s, c, v, t, deltas, packed_info, depth, opacity, trans, weights, n_used)
         return color, color_var, depth, depth_var, opacity
 
     @staticmethod
     def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity):
-        s, c, v, t, deltas, packed_info, depth, opacity, trans, n_used = ctx.saved_tensors
+        s, c, v, t, deltas, packed_info, depth, opacity, trans, weights, n_used = ctx.saved_tensors
         _, bwd = _kernels(s.dtype)
         g = [
             torch.zeros_like(ref) if gi is None else gi.contiguous()
@@ -294,7 +295,7 @@ class _Composite(torch.autograd.Function):
         v_rgbs = torch.zeros_like(c)
         v_svars = torch.zeros_like(v)
         if packed_info.shape[0] > 0:
-            bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, n_used, *g,
+            bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, weights, n_used, *g,
                 v_sigmas, v_rgbs, v_svars)
         return v_sigmas, v_rgbs, v_svars, None, None, None, None
 
