@@ -225,10 +225,12 @@ def _axes(img, box, xlim, ylim, xlabel, ylabel, title, nticks=5):
     return to_px
 
 
-def _legend(img, labels, origin):
-    for i, lab in enumerate(labels):
+def _legend(img, labels, origin, colors=None):
+    """Line-swatch legend, one row per label, rows 18 px apart from ``origin`` (x, y)."""
+    colors = colors or [_COLORS[i % len(_COLORS)] for i in range(len(labels))]
+    for i, (lab, col) in enumerate(zip(labels, colors)):
         x, y = origin[0], origin[1] + 18 * i
-        cv2.line(img, (x, y), (x + 20, y), _COLORS[i % len(_COLORS)], 2)
+        cv2.line(img, (x, y), (x + 20, y), col, 2)
         cv2.putText(img, lab, (x + 26, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
 
 
@@ -252,7 +254,8 @@ def plot_cdf(path: str | Path, curves: dict[str, tuple[np.ndarray, np.ndarray]],
             xs = np.linspace(0, xmax, 400)
             ys = 100.0 * np.searchsorted(e, xs, side="right") / len(e)
             cv2.polylines(img, [to_px(xs, ys)], False, _COLORS[ci % len(_COLORS)], 2, cv2.LINE_AA)
-    _legend(img, list(curves), (box[0] - 480, 395))
+    x1, y1 = panels[0][0][2:]
+    _legend(img, list(curves), (x1 - 200, y1 - 12 - 18 * (len(curves) - 1)))
     return _imwrite(path, img)
 
 
@@ -282,10 +285,8 @@ def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, o
     cv2.polylines(img, [gp], False, _COLORS[2], 2, cv2.LINE_AA)
     for i in np.flatnonzero(ok):
         cv2.circle(img, tuple(ep[i]), 2, _COLORS[1], -1, cv2.LINE_AA)
-    _legend(img, ["ground truth"], (420, 625))
-    cv2.circle(img, (250, 625), 3, _COLORS[1], -1)
-    cv2.putText(img, f"estimated ({int(ok.sum())}/{len(ok)})", (260, 629), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
-                (0, 0, 0), 1, cv2.LINE_AA)
+    _legend(img, ["ground truth", f"estimated ({int(ok.sum())}/{len(ok)} localized)"], (380, 30),
+            [_COLORS[2], _COLORS[1]])
     return _imwrite(path, img)
 
 

@@ -27,7 +27,9 @@ receptive field to 135 px (of a 320×240 input) at no extra cost. On the 2-core 
 training step of 8 images (forward + backward + Adam, channels-last) takes ≈ 0.5 s; a single
 forward ≈ 15 ms. ReLU everywhere, no normalisation (batches are
 small; DSAC*/ACE do the same). The input is an RGB image (0..255, normalised inside); the output
-coordinates are relative to the scene centre, in metres, so the γ bias starts at 0.
+coordinates are relative to the scene centre, in metres, so the γ bias starts at 0; γ is the
+raw head output times ``coord_scale`` (the RMS of the training targets about the centre, set by the
+trainer), so the head learns O(1) values.
 
 Output cell ``(i, j)`` corresponds to the input pixel ``(v, u) = (8i + 4, 8j + 4)``, whose centre
 is at ``(8j + 4.5, 8i + 4.5)`` (pixel centres at ``u + 0.5``); see :meth:`SCRNet.cell_centers`.
@@ -58,12 +60,15 @@ class NetConfig:
     width: int = 48  # channels of the first stage; the stages use width, 2·width, 4·width
     head_width: int = 256  # channels of the 1×1 layers
     dilations: tuple[int, ...] = (1, 2, 4)  # dilations of the 3×3 layers at stride 8
+    coord_scale: float = 1.0  # metres: γ = coord_scale · (raw γ), set to the spread of the training targets
 
     def __post_init__(self):
         if self.head not in ("evidential", "l1"):
             raise ValueError(f"head: expected 'evidential' or 'l1', got {self.head!r}")
         if self.width < 1 or self.head_width < 1:
             raise ValueError(f"width/head_width must be positive, got {self.width}/{self.head_width}")
+        if not self.coord_scale > 0:
+            raise ValueError(f"coord_scale must be positive, got {self.coord_scale}")
         self.dilations = tuple(int(d) for d in self.dilations)
 
 
@@ -122,7 +127,12 @@ class SCRNet(nn.Module):
         H, W = image_B3HW.shape[-2:]
         if H % self.OUTPUT_STRIDE or W % self.OUTPUT_STRIDE:
             raise ValueError(f"image_B3HW: H and W must be multiples of {self.OUTPUT_STRIDE}, got {H}×{W}")
-        return self.head(self.features(self.normalize(image_B3HW)))
+        raw = self.head(self.features(self.normalize(image_B3HW)))
+        if self.cfg.coord_scale == 1.0:
+            return raw
+        # γ in units of the scene's spread: the head then works at O(1) values (Adam steps are
+        # scale-free, so an unscaled head needs hundreds of steps just to reach metre-sized outputs)
+        return torch.cat([raw[:, :3] * self.cfg.coord_scale, raw[:, 3:]], dim=1)
 
     @torch.no_grad()
     def predict(self, image_B3HW: Tensor) -> dict[str, Tensor]:

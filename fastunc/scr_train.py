@@ -340,6 +340,14 @@ def load_checkpoint(run: str | Path) -> tuple[SCRNet, dict]:
 # training
 
 
+def _coord_spread(views: list[ViewTargets]) -> float:
+    """Root-mean-square (m, pooled over x, y, z) of the views' valid targets about the scene centre."""
+    pts = np.concatenate([v.coords[::8, ::8][v.weight[::8, ::8] > 0] for v in views])
+    if len(pts) == 0:
+        raise ValueError("no valid target coordinates in the training views (all depth invalid?)")
+    return float(max(np.sqrt(np.mean(pts.astype(np.float64) ** 2)), 1e-3))
+
+
 def _lr_factor(progress: float) -> float:
     """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
     if progress < 0.05:
@@ -399,7 +407,8 @@ def run_train(cfg: TrainConfig) -> Path:
     elif resume_ckpt is not None:  # the run's own architecture, whatever the options say
         net = SCRNet(NetConfig(**resume_ckpt["net_config"]))
     else:
-        net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width))
+        coord_scale = _coord_spread(views)
+        net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width, coord_scale=coord_scale))
     net = net.to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
