@@ -7,25 +7,27 @@ stride 8, 1×1 layers at the end — but is sized to train in minutes on two CPU
 ==========================  =================  ==========  ==============
 layer                       out (320×240 in)   params      MMACs / image
 ==========================  =================  ==========  ==============
-conv3×3 s2    3→48           48 × 120 × 160       1.3 k        24.9
-conv3×3 s2   48→96           96 ×  60 ×  80      41.6 k       199.1
-conv3×3      96→96           96 ×  60 ×  80      83.0 k       398.1
-conv3×3 s2   96→192         192 ×  30 ×  40     166.1 k       199.1
-conv3×3     192→192         192 ×  30 ×  40     332.0 k       398.1
-conv3×3 d2  192→192         192 ×  30 ×  40     332.0 k       398.1
-conv3×3 d4  192→192         192 ×  30 ×  40     332.0 k       398.1
-conv1×1     192→256         256 ×  30 ×  40      49.4 k        59.0
+conv3×3 s2    3→32           32 × 120 × 160       0.9 k        16.6
+conv3×3 s2   32→64           64 ×  60 ×  80      18.5 k        88.5
+conv3×3      64→64           64 ×  60 ×  80      36.9 k       177.0
+conv3×3 s2   64→128         128 ×  30 ×  40      73.9 k        88.5
+conv3×3     128→128         128 ×  30 ×  40     147.6 k       177.0
+conv3×3 d2  128→128         128 ×  30 ×  40     147.6 k       177.0
+conv3×3 d4  128→128         128 ×  30 ×  40     147.6 k       177.0
+conv1×1     128→256         256 ×  30 ×  40      33.0 k        39.3
 conv1×1     256→256         256 ×  30 ×  40      65.8 k        78.6
-conv1×1     256→C             C ×  30 ×  40     C·257 + C      C·0.31
+conv1×1     256→C             C ×  30 ×  40     C·257          C·0.31
 ==========================  =================  ==========  ==============
 
 C = 12 for the evidential head (``[γ, ν, α, β]`` × xyz), 3 for the plain SCRNet baseline.
-With the default ``width=48``: 1.406 M parameters and 2.16 GMACs (4.3 GFLOPs) per 320×240
-image for the evidential head (1.404 M / 2.15 GMACs for the L1 head; exact numbers from
+With the default ``width=32``: 0.675 M parameters and 1.02 GMACs (2.05 GFLOPs) per 320×240
+image for the evidential head (0.673 M / 1.02 GMACs for the L1 head; exact numbers from
 :func:`count_params`, :func:`count_macs`). Dilations 2 and 4 in the last 3×3 layers widen the
-receptive field to 135 px (of a 320×240 input) at no extra cost. On the 2-core dev machine one
-training step of 8 images (forward + backward + Adam, channels-last) takes ≈ 0.5 s; a single
-forward ≈ 15 ms. ReLU everywhere, no normalisation (batches are
+receptive field to 135 px (of a 320×240 input) at no extra cost. On the idle 2-core dev machine
+one training step of 8 images (forward + backward + Adam, channels-last) takes ≈ 0.18 s and a
+single forward ≈ 8 ms (``width=48``: 1.41 M parameters, 2.16 GMACs, ≈ 0.49 s per step — the
+narrower net was chosen because a 20-minute budget on shared cores is step-bound).
+ReLU everywhere, no normalisation (batches are
 small; DSAC*/ACE do the same). The input is an RGB image (0..255, normalised inside); the output
 coordinates are relative to the scene centre, in metres, so the γ bias starts at 0; γ is the
 raw head output times ``coord_scale`` (the RMS of the training targets about the centre, set by the
@@ -57,7 +59,7 @@ class NetConfig:
     """Architecture of :class:`SCRNet` (stored in checkpoints so a net can be rebuilt)."""
 
     head: str = "evidential"  # "evidential" (12 channels: γ, ν, α, β per xyz) or "l1" (3 channels: γ)
-    width: int = 48  # channels of the first stage; the stages use width, 2·width, 4·width
+    width: int = 32  # channels of the first stage; the stages use width, 2·width, 4·width
     head_width: int = 256  # channels of the 1×1 layers
     dilations: tuple[int, ...] = (1, 2, 4)  # dilations of the 3×3 layers at stride 8
     coord_scale: float = 1.0  # metres: γ = coord_scale · (raw γ), set to the spread of the training targets

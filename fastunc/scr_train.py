@@ -81,7 +81,7 @@ class TrainConfig:
     batch_size: int = 8  # images per step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
     weight_decay: float = 0.0  # Adam weight decay
-    width: int = 48  # net width (see NetConfig)
+    width: int = 32  # net width (see NetConfig)
     head_width: int = 256  # width of the 1×1 layers
     aug_rotation_deg: float = 10.0  # max in-plane rotation
     aug_scale: float = 1.2  # scale drawn log-uniformly in [1/s, s]

@@ -1,0 +1,272 @@
+"""E-SCRNet: network, dataset/augmentation, rendered-view reader, training, checkpoints, predict,
+localization end to end, CLI. Runs on a tiny demo scene (64×48) with a narrow net."""
+
+import json
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fastunc import cli
+from fastunc.demo_scene import make_demo_scene
+from fastunc.evidential import kappa_from_variance
+from fastunc.localize import LocalizeConfig, run_localize
+from fastunc.scene import load_scene
+from fastunc.scr_net import NetConfig, SCRNet, count_macs, count_params
+from fastunc.scr_train import (
+    PredictConfig,
+    SCRDataset,
+    TrainConfig,
+    ViewTargets,
+    frame_targets,
+    load_checkpoint,
+    load_render_views,
+    predict_frame,
+    run_predict,
+    run_train,
+    save_checkpoint,
+)
+
+TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo") / "scene"
+    return make_demo_scene(root, width=64, height=48, n_train=24, n_test=6, supersample=1)
+
+
+@pytest.fixture(scope="module")
+def trained(demo, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "ev"
+    # 4 frames, no augmentation: a tiny net starts fitting them within 150 steps (user CPU ≈ 15 s)
+    cfg = TrainConfig(scene=str(demo), out=str(run), steps=150, seed=0, aug_rotation_deg=0, aug_scale=1.0,
+                      aug_brightness=0, aug_contrast=0, **{**TINY, "every": 6})
+    run_train(cfg)
+    return run, cfg
+
+
+def _median_train_error(net, ckpt, frames):
+    errs = []
+    for fr in frames:
+        pred = predict_frame(net, fr.rgb, ckpt["center"])
+        gt = frame_targets(fr, np.zeros(3)).coords[4::8, 4::8]
+        ok = np.isfinite(gt).all(-1)
+        errs.append(np.linalg.norm(pred["coords"] - gt, axis=-1)[ok])
+    return float(np.median(np.concatenate(errs)))
+
+
+# ----------------------------------------------------------------------------------------------
+# network
+
+
+def test_net_shapes_and_documented_size():
+    net = SCRNet()
+    assert count_params(net) == 674_828  # documented in the scr_net docstring
+    assert abs(count_macs(net) / 1e9 - 1.023) < 0.001
+    x = torch.zeros(2, 3, 240, 320)
+    assert net(x).shape == (2, 12, 30, 40)
+    out = net.eval().predict(x)
+    assert set(out) == {"coords", "epistemic", "aleatoric"}
+    assert (out["epistemic"] > 0).all() and (out["aleatoric"] > 0).all()
+    l1 = SCRNet(NetConfig(head="l1", width=8, head_width=16))
+    assert set(l1.eval().predict(torch.zeros(1, 3, 16, 16))) == {"coords"}
+    with pytest.raises(ValueError, match="multiples of 8"):
+        net(torch.zeros(1, 3, 20, 24))
+    with pytest.raises(ValueError, match="head"):
+        NetConfig(head="l2")
+    c = SCRNet.cell_centers(2, 3)
+    assert c.shape == (2, 3, 2) and tuple(c[1, 2]) == (20.5, 12.5)
+
+
+# ----------------------------------------------------------------------------------------------
+# dataset
+
+
+def _pixel_view(H=48, W=64):
+    """A view whose coordinates are its own pixel indices (u, v, 0) and whose colours encode them."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    rgb = np.stack([u * 2, v * 2, np.zeros_like(u)], -1).astype(np.uint8)
+    return ViewTargets("px", rgb, np.stack([u, v, np.zeros_like(u)], -1), np.ones((H, W), np.float32))
+
+
+def test_augmentation_keeps_targets_consistent():
+    cfg = TrainConfig(scene="", aug_rotation_deg=15, aug_scale=1.3, aug_brightness=0, aug_contrast=0)
+    ds = SCRDataset([_pixel_view()], cfg)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        img, coords, mask, weight = ds.item(0, rng)
+        assert img.shape == (3, 48, 64) and coords.shape == (3, 6, 8) and mask.shape == (6, 8)
+        ys, xs = np.nonzero(mask)
+        assert len(ys) > 10
+        # the augmented image at a cell centre shows the pixel whose coordinates are the target
+        seen_u = img[0, ys * 8 + 4, xs * 8 + 4] / 2
+        seen_v = img[1, ys * 8 + 4, xs * 8 + 4] / 2
+        assert np.abs(seen_u - coords[0, ys, xs]).max() <= 1.0
+        assert np.abs(seen_v - coords[1, ys, xs]).max() <= 1.0
+        assert (weight[~mask] == 0).all() and (coords[:, ~mask] == 0).all()
+
+
+def test_dataset_without_augmentation_matches_backprojection(demo):
+    fr = load_scene(demo, split="train", every=8).frames[0]
+    center = np.array([1.0, 2.0, 0.5])
+    ds = SCRDataset([frame_targets(fr, center)], TrainConfig(scene=""))
+    batch = ds.sample([0], None)
+    assert batch["image_B3HW"].shape == (1, 3, 48, 64)
+    from fastunc.geometry import backproject
+
+    pts = backproject(fr.depth, fr.K, fr.c2w)[4::8, 4::8] - center
+    np.testing.assert_allclose(batch["coords_B3hw"][0].permute(1, 2, 0).numpy(), pts, atol=1e-5)
+    assert batch["mask_Bhw"].all()
+
+
+def _write_render_dir(demo, out, H=48, W=64):
+    """A render-stage folder: frames layout + .unc.npz, with a noisy left half."""
+    out.mkdir()
+    sc = load_scene(demo, split="train", every=12)
+    (out / "camera-intrinsics.txt").write_text("\n".join(" ".join(map(str, r)) for r in sc.frames[0].K) + "\n")
+    for fr in sc.frames:
+        cv2.imwrite(str(out / f"{fr.name}.color.png"), fr.rgb[..., ::-1])
+        cv2.imwrite(str(out / f"{fr.name}.depth.png"), (fr.depth * 1000).round().astype(np.uint16))
+        np.savetxt(out / f"{fr.name}.pose.txt", fr.c2w)
+        cvar = np.full((H, W), 0.01, np.float32)
+        cvar[:, : W // 2] = 0.5  # over max_color_var → ignored
+        np.savez(out / f"{fr.name}.unc.npz", depth=fr.depth.astype(np.float32), color_var=cvar,
+                 depth_var=np.full((H, W), 0.02, np.float32), opacity=np.ones((H, W), np.float32))
+    return sc
+
+
+def test_render_views_masks_and_kappa(demo, tmp_path):
+    sc = _write_render_dir(demo, tmp_path / "render")
+    cfg = TrainConfig(scene="", downscale=1)
+    views = load_render_views(tmp_path / "render", np.zeros(3), cfg)
+    assert len(views) == len(sc.frames)
+    w = views[0].weight
+    assert (w[:, :32] == 0).all()
+    np.testing.assert_allclose(w[:, 32:], kappa_from_variance(0.01, 0.02), rtol=1e-6)
+    # missing uncertainty file → error naming it
+    (tmp_path / "render" / f"{sc.frames[0].name}.unc.npz").unlink()
+    with pytest.raises(FileNotFoundError, match="unc.npz"):
+        load_render_views(tmp_path / "render", np.zeros(3), cfg)
+    with pytest.raises(FileNotFoundError, match="render folder"):
+        load_render_views(tmp_path / "nope", np.zeros(3), cfg)
+
+
+def test_bad_unc_file_named(demo, tmp_path):
+    sc = _write_render_dir(demo, tmp_path / "render")
+    bad = tmp_path / "render" / f"{sc.frames[0].name}.unc.npz"
+    np.savez(bad, depth=np.zeros((48, 64), np.float32))
+    with pytest.raises(ValueError, match="color_var"):
+        load_render_views(tmp_path / "render", np.zeros(3), TrainConfig(scene="", downscale=1))
+
+
+# ----------------------------------------------------------------------------------------------
+# training, checkpoints
+
+
+def test_tiny_training_lowers_coordinate_error(trained, demo):
+    run, cfg = trained
+    net, ckpt = load_checkpoint(run)
+    frames = load_scene(demo, split="train", every=6).frames
+    untrained = SCRNet(NetConfig(width=16, head_width=32, coord_scale=net.cfg.coord_scale)).eval()
+    before = _median_train_error(untrained, ckpt, frames)
+    after = _median_train_error(net, ckpt, frames)
+    assert after < 0.9 * before, (before, after)  # 150 tiny steps: ≈ 2.08 m → 1.69 m measured
+    assert ckpt["step"] == 150 and ckpt["final"]
+    assert json.loads((run / "config.json").read_text())["steps"] == 150
+    hist = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
+    assert hist[-1]["step"] == 150
+
+
+def test_resume_and_finetune(trained, tmp_path):
+    run, cfg = trained
+    # resume: copy the run, ask for more steps
+    import shutil
+
+    run2 = tmp_path / "resumed"
+    shutil.copytree(run, run2)
+    run_train(replace(cfg, out=str(run2), steps=155, resume=True))
+    _, ck2 = load_checkpoint(run2)
+    assert ck2["step"] == 155
+    # finetune: new run initialised from the trained weights, same scene centre
+    run_train(replace(cfg, out=str(tmp_path / "ft"), steps=3, init=str(run)))
+    _, ck3 = load_checkpoint(tmp_path / "ft")
+    _, ck1 = load_checkpoint(run)
+    assert ck3["step"] == 3 and ck3["center"] == ck1["center"]
+    with pytest.raises(ValueError, match="head"):
+        run_train(replace(cfg, out=str(tmp_path / "ft2"), steps=1, init=str(run), loss="l1"))
+    with pytest.raises(FileNotFoundError, match="resume"):
+        run_train(replace(cfg, out=str(tmp_path / "none"), resume=True))
+
+
+def test_bad_checkpoints_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="garbage.pt"):
+        load_checkpoint(garbage)
+    other = tmp_path / "other.pt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(ValueError, match="other.pt.*not a fastunc SCR checkpoint"):
+        load_checkpoint(other)
+    wrong = tmp_path / "wrong.pt"
+    save_checkpoint(wrong, {"format": "fastunc.scr", "version": 1, "net_config": {"width": 8},
+                            "state_dict": {"bogus": torch.zeros(1)}})
+    with pytest.raises(ValueError, match="wrong.pt.*architecture"):
+        load_checkpoint(wrong)
+
+
+def test_bad_scenes_name_the_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_such_scene"):
+        run_train(TrainConfig(scene=str(tmp_path / "no_such_scene"), out=str(tmp_path / "r")))
+    empty = tmp_path / "empty_scene"
+    empty.mkdir()
+    with pytest.raises((ValueError, FileNotFoundError), match="empty_scene"):
+        run_train(TrainConfig(scene=str(empty), out=str(tmp_path / "r")))
+    with pytest.raises(ValueError, match="loss"):
+        TrainConfig(scene="x", loss="l2")
+
+
+# ----------------------------------------------------------------------------------------------
+# predict, localize, CLI
+
+
+def test_predict_writes_maps_and_previews(trained, demo, tmp_path):
+    run, _ = trained
+    out = run_predict(PredictConfig(run=str(run), scene=str(demo), out=str(tmp_path / "pred")))
+    files = sorted(out.glob("*.scr.npz"))
+    assert len(files) == 6
+    with np.load(files[0]) as z:
+        assert z["coords"].shape == (6, 8, 3) and z["epistemic"].shape == (6, 8, 3)
+        assert z["aleatoric"].shape == (6, 8, 3) and z["pixels"].shape == (6, 8, 2)
+        assert (z["epistemic"] > 0).all()
+    assert len(list(out.glob("*.epistemic.png"))) == 6
+
+
+def test_localize_end_to_end(trained, demo, tmp_path):
+    run, _ = trained
+    rep = run_localize(LocalizeConfig(run=str(run), scene=str(demo), out=str(tmp_path / "loc"), reproj_px=3.0))
+    s = rep["summary"]
+    assert s["n_queries"] == 6 and s["mean_correspondences"] == 29  # ceil(0.6 · 48)
+    for f in ("report.md", "report.json", "errors.tsv", "cdf.png", "trajectory.png"):
+        assert (tmp_path / "loc" / f).is_file(), f
+    assert json.loads((tmp_path / "loc" / "report.json").read_text())["summary"]["n_queries"] == 6
+    rep_u = run_localize(LocalizeConfig(run=str(run), scene=str(demo), out=str(tmp_path / "loc_u"),
+                                        mode="uncertain", plots=False))
+    assert rep_u["summary"]["mean_correspondences"] == 19
+
+
+def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
+    run = tmp_path / "l1"
+    rc = cli.main(["scr", "train", str(demo), "--out", str(run), "--loss", "l1", "--steps", "3", "--every", "4",
+                   "--downscale", "1", "--width", "8", "--batch-size", "2"])
+    assert rc == 0
+    net, ckpt = load_checkpoint(run)
+    assert not net.evidential and ckpt["train_config"]["loss"] == "l1"
+    rc = cli.main(["localize", str(run), str(demo), "--mode", "confident", "--out", str(tmp_path / "x")])
+    assert rc == 2 and "evidential" in capsys.readouterr().err
+    rc = cli.main(["localize", str(run), str(demo), "--mode", "all", "--out", str(tmp_path / "loc"), "--no-plots"])
+    assert rc == 0 and (tmp_path / "loc" / "report.md").is_file()
