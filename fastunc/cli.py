@@ -18,6 +18,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.demo_scene",
     "fastunc.fit",
     "fastunc.nerf_eval",
+    "fastunc.candidates",
+    "fastunc.render_views",
     "fastunc.bench",
     "fastunc.scr_train",
     "fastunc.localize",

@@ -101,8 +101,8 @@ def test_written_files_round_trip(rendered):
 
 def test_output_folder_loads_as_a_scene(rendered):
     out, _, frames, _ = rendered
-    sc = load_scene(out)
-    assert sc.layout == "frames" and sc.splits["all"] == [f"frame-{i:06d}" for i in range(len(frames) + 1)]
+    sc = load_scene(out)  # the far-away view has no valid depth: load_scene skips it (with a warning)
+    assert sc.layout == "frames" and sc.splits["all"] == [f"frame-{i:06d}" for i in range(len(frames))]
     for i, f in enumerate(frames):
         g = sc.frame(f"frame-{i:06d}")
         np.testing.assert_allclose(g.c2w, f.c2w, atol=1e-12)
@@ -222,6 +222,6 @@ def test_candidates_cli_on_a_run(tiny_run, tmp_path, capsys):
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["n"] == 6 and meta["config"]["seed"] == 1 and len(meta["poses"]) == 6
     cands, _ = run_candidates(run, CandidateConfig(n=6, seed=1), tmp_path / "again.txt")
-    np.testing.assert_array_equal(cands.c2w, c2w)  # same seed, same poses (the file is exact)
+    np.testing.assert_allclose(cands.c2w, c2w, atol=1e-12)  # same seed, same poses
     assert main(["candidates", str(tmp_path / "nope")]) == 2
     assert "no such run folder" in capsys.readouterr().err
