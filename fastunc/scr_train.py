@@ -34,7 +34,7 @@ from tqdm import tqdm
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png
-from .scene import load_scene, scene_bounds
+from .scene import downscale_frame, load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
 __all__ = [
@@ -169,34 +169,54 @@ def load_frames(scene: str | Path, split: str, every: int, downscale: int):
     return load_scene(path, downscale=downscale, split=split, every=every).frames
 
 
-def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig) -> list[ViewTargets]:
+def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig,
+                      hw: tuple[int, int] | None = None) -> list[ViewTargets]:
     """Rendered views of the render stage, with ignore masks and κ weights.
 
     ``render_dir`` is a frames-layout scene (``frame-XXXXXX.color.png``, ``.depth.png``, ``.pose.txt``,
     ``camera-intrinsics.txt``) plus per frame ``frame-XXXXXX.unc.npz`` holding float32 ``depth`` [H, W]
-    (m), ``color_var`` [H, W], ``depth_var`` [H, W] (m²) and ``opacity`` [H, W]. The npz depth
-    (exact) replaces the PNG's millimetres. Pixels with ``color_var > max_color_var``,
-    ``depth_var > max_depth_var`` or ``opacity < min_opacity`` are ignored; the others weigh
-    ``κ = exp(−2 (σ²_c + σ²_z))``.
+    (m), ``color_var`` [H, W], ``depth_var`` [H, W] (m²) and ``opacity`` [H, W], at the render's own
+    resolution. The npz depth (exact) replaces the PNG's millimetres. Pixels with
+    ``color_var > max_color_var``, ``depth_var > max_depth_var`` or ``opacity < min_opacity`` are
+    ignored; the others weigh ``κ = exp(−2 (σ²_c + σ²_z))``.
+
+    Args:
+        hw: (H, W) of the real training frames; renders at an integer multiple of it are downscaled
+            to it (RGB area-averaged, depth as :func:`fastunc.scene.downscale_frame`, variances and
+            opacity area-averaged). ``None``: keep the render resolution.
     """
     root = Path(render_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--extra: render folder not found: {root}")
-    sc = load_scene(root, downscale=cfg.downscale)
+    sc = load_scene(root)
     views = []
     for fr in sc.frames:
         unc_path = _find_unc(root, fr.name)
-        unc = _read_unc(unc_path, fr.depth.shape, cfg.downscale)
+        unc = _read_unc(unc_path, fr.depth.shape)
+        f = _render_factor(fr.hw, hw, root)
+        if f > 1:
+            fr.rgb, unc["depth"], fr.K = downscale_frame(fr.rgb, unc["depth"], fr.K, f)
+            h, w = unc["depth"].shape
+            for k in ("color_var", "depth_var", "opacity"):
+                unc[k] = cv2.resize(unc[k][: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
         keep = ((unc["color_var"] <= cfg.max_color_var) & (unc["depth_var"] <= cfg.max_depth_var)
                 & (unc["opacity"] >= cfg.min_opacity))
         kappa = np.where(keep, kappa_from_variance(unc["color_var"], unc["depth_var"]), 0.0)
         fr.depth = unc["depth"]
         views.append(frame_targets(fr, center, kappa))
-    if not views:
-        raise ValueError(f"--extra {root}: no rendered frames found")
     log.info("extra: %d rendered views from %s (%.0f %% of pixels kept)", len(views), root,
              100.0 * np.mean([(v.weight > 0).mean() for v in views]))
     return views
+
+
+def _render_factor(render_hw: tuple[int, int], hw: tuple[int, int] | None, root: Path) -> int:
+    if hw is None or tuple(render_hw) == tuple(hw):
+        return 1
+    f = render_hw[0] // hw[0]
+    if f < 1 or render_hw[0] != f * hw[0] or render_hw[1] != f * hw[1]:
+        raise ValueError(f"--extra {root}: rendered views are {render_hw[1]}x{render_hw[0]}, not an integer "
+                         f"multiple of the training frames' {hw[1]}x{hw[0]}")
+    return f
 
 
 def _find_unc(root: Path, name: str) -> Path:
@@ -206,7 +226,7 @@ def _find_unc(root: Path, name: str) -> Path:
     raise FileNotFoundError(f"{root}: missing uncertainty file {name}.unc.npz (render-stage output expected)")
 
 
-def _read_unc(path: Path, hw: tuple[int, int], downscale: int) -> dict[str, np.ndarray]:
+def _read_unc(path: Path, hw: tuple[int, int]) -> dict[str, np.ndarray]:
     try:
         with np.load(path) as z:
             unc = {k: np.asarray(z[k], np.float32) for k in ("depth", "color_var", "depth_var", "opacity")}
@@ -216,11 +236,7 @@ def _read_unc(path: Path, hw: tuple[int, int], downscale: int) -> dict[str, np.n
         raise ValueError(f"{path}: cannot read uncertainty npz ({e})") from None
     for k, a in unc.items():
         if a.shape != tuple(hw):
-            if downscale > 1 and a.shape == (hw[0] * downscale, hw[1] * downscale):
-                interp = cv2.INTER_NEAREST if k == "depth" else cv2.INTER_AREA
-                unc[k] = cv2.resize(a, (hw[1], hw[0]), interpolation=interp)
-            else:
-                raise ValueError(f"{path}: array {k!r} has shape {a.shape}, expected {tuple(hw)}")
+            raise ValueError(f"{path}: array {k!r} has shape {a.shape}, expected {tuple(hw)} (the rendered image's)")
     return unc
 
 
@@ -393,7 +409,7 @@ def run_train(cfg: TrainConfig) -> Path:
     center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
     views = [frame_targets(f, center) for f in frames]
     for d in cfg.extra:
-        views += load_render_views(d, center, cfg)
+        views += load_render_views(d, center, cfg, hw=frames[0].hw)
     t_data = time.perf_counter() - t0
     log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
              t_data, np.round(center, 3).tolist())

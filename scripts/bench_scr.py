@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from fastunc.localize import LocalizeConfig, plot_cdf, run_localize
-from fastunc.scr_train import TrainConfig, load_frames, run_train
+from fastunc.io import atomic_write_json, atomic_write_text
+from fastunc.scr_train import TrainConfig, load_checkpoint, load_frames, run_train
 
 log = logging.getLogger("bench_scr")
 
@@ -31,6 +32,35 @@ DEFAULT_SCENE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" /
 
 def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def text_table(results: dict) -> str:
+    """The printed table: one row per (net, mode), then training times and peak memory."""
+    hdr = (f"{'method':<22} {'acc 5cm/5°':>10} {'2cm/2°':>7} {'10cm/10°':>8} {'median cm, °':>14} "
+           f"{'mean cm, °':>14} {'coord L1 m':>10} {'#corr':>6} {'RANSAC ms':>9} {'query ms':>8}")
+    lines = [hdr, "-" * len(hdr)]
+    for label, s in results["localize"].items():
+        lines.append(f"{label:<22} {s['acc_5cm_5deg']:>10.1f} {s['acc_2cm_2deg']:>7.1f} {s['acc_10cm_10deg']:>8.1f} "
+                     f"{s['median_t_cm']:>7.2f}, {s['median_r_deg']:<5.2f} {s['mean_t_cm']:>7.2f}, {s['mean_r_deg']:<5.2f} "
+                     f"{s['mean_coord_l1_m']:>10.3f} {s['mean_correspondences']:>6.0f} {s['ransac_ms_mean']:>9.1f} "
+                     f"{s['query_ms_mean']:>8.1f}")
+    for loss, t in results["train"].items():
+        lines.append(f"train {loss}: {t['seconds'] / 60:.1f} min, {t['steps']} steps, {t['n_views']} views")
+    lines.append(f"peak RSS: {results['peak_rss_gb']:.2f} GB")
+    return "\n".join(lines)
+
+
+def markdown_table(results: dict) -> str:
+    """The same results as a Markdown table (for docs/)."""
+    rows = ["| method | % < 5 cm, 5° | % < 2 cm, 2° | % < 10 cm, 10° | median (cm, °) | mean (cm, °) "
+            "| coord L1 (m) | corr. / query | RANSAC ms | query ms |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for label, s in results["localize"].items():
+        rows.append(f"| {label} | {s['acc_5cm_5deg']:.1f} | {s['acc_2cm_2deg']:.1f} | {s['acc_10cm_10deg']:.1f} "
+                    f"| {s['median_t_cm']:.1f}, {s['median_r_deg']:.2f} | {s['mean_t_cm']:.1f}, {s['mean_r_deg']:.2f} "
+                    f"| {s['mean_coord_l1_m']:.3f} | {s['mean_correspondences']:.0f} | {s['ransac_ms_mean']:.1f} "
+                    f"| {s['query_ms_mean']:.1f} |")
+    return "\n".join(rows) + "\n"
 
 
 def main(argv=None) -> int:
@@ -47,10 +77,18 @@ def main(argv=None) -> int:
     ap.add_argument("--losses", default="evidential,l1", help="comma list of evidential,l1")
     ap.add_argument("--work", default="bench/scr", help="folder for the runs")
     ap.add_argument("--json", default="", help="write results here")
+    ap.add_argument("--md", default="", help="write the table as Markdown here")
+    ap.add_argument("--from-json", default="", help="only print (and --md) the tables of an earlier --json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reuse", action="store_true", help="skip training where WORK/<loss>/checkpoint.pt is final")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text())
+        print(text_table(results))
+        if args.md:
+            atomic_write_text(args.md, markdown_table(results))
+        return 0
 
     scene = args.scene
     if args.demo:
@@ -69,9 +107,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         if not (args.reuse and (run / "checkpoint.pt").exists()):
             run_train(cfg)
-        import torch
-
-        ck = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)
+        _, ck = load_checkpoint(run)
         results["train"][loss] = {"seconds": ck["train_seconds"], "wall_s": time.perf_counter() - t0,
                                   "steps": ck["step"], "n_views": ck["n_views"]}
         modes = ("all", "confident", "uncertain") if loss == "evidential" else ("all",)
@@ -84,22 +120,11 @@ def main(argv=None) -> int:
             curves[label] = rep.pop("curves")
     results["peak_rss_gb"] = _peak_rss_gb()
     plot_cdf(work / "cdf_all.png", curves)
-
-    hdr = (f"{'method':<22} {'acc 5cm/5°':>10} {'2cm/2°':>7} {'10cm/10°':>8} {'median cm, °':>14} "
-           f"{'mean cm, °':>14} {'coord L1 m':>10} {'#corr':>6} {'RANSAC ms':>9} {'query ms':>8}")
-    lines = [hdr, "-" * len(hdr)]
-    for label, s in results["localize"].items():
-        lines.append(f"{label:<22} {s['acc_5cm_5deg']:>10.1f} {s['acc_2cm_2deg']:>7.1f} {s['acc_10cm_10deg']:>8.1f} "
-                     f"{s['median_t_cm']:>7.2f}, {s['median_r_deg']:<5.2f} {s['mean_t_cm']:>7.2f}, {s['mean_r_deg']:<5.2f} "
-                     f"{s['mean_coord_l1_m']:>10.3f} {s['mean_correspondences']:>6.0f} {s['ransac_ms_mean']:>9.1f} "
-                     f"{s['query_ms_mean']:>8.1f}")
-    for loss, t in results["train"].items():
-        lines.append(f"train {loss}: {t['seconds'] / 60:.1f} min, {t['steps']} steps, {t['n_views']} views")
-    lines.append(f"peak RSS: {results['peak_rss_gb']:.2f} GB")
-    print("\n".join(lines))
+    print(text_table(results))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        atomic_write_json(args.json, results)
+    if args.md:
+        atomic_write_text(args.md, markdown_table(results))
     return 0
 
 

@@ -146,6 +146,29 @@ def test_render_views_masks_and_kappa(demo, tmp_path):
     w = views[0].weight
     assert (w[:, :32] == 0).all()
     np.testing.assert_allclose(w[:, 32:], kappa_from_variance(0.01, 0.02), rtol=1e-6)
+    # renders at twice the training resolution are brought down to it
+    big = tmp_path / "render2x"
+    big.mkdir()
+    for f in (tmp_path / "render").iterdir():
+        if f.name.endswith(".npz"):
+            with np.load(f) as z:
+                np.savez(big / f.name, **{k: cv2.resize(z[k], (128, 96), interpolation=cv2.INTER_NEAREST) for k in z})
+        elif f.name.endswith(".png"):
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(big / f.name), cv2.resize(img, (128, 96), interpolation=cv2.INTER_NEAREST))
+        elif f.name == "camera-intrinsics.txt":
+            K = np.loadtxt(f)
+            K[:2] *= 2
+            np.savetxt(big / f.name, K)
+        else:
+            (big / f.name).write_bytes(f.read_bytes())
+    views2 = load_render_views(big, np.zeros(3), cfg, hw=(48, 64))
+    assert views2[0].weight.shape == (48, 64)
+    np.testing.assert_allclose(views2[0].weight, w, rtol=1e-5)
+    ok = np.isfinite(views2[0].coords).all(-1) & np.isfinite(views[0].coords).all(-1)
+    assert np.median(np.abs(views2[0].coords - views[0].coords)[ok]) < 0.02
+    with pytest.raises(ValueError, match="integer"):
+        load_render_views(big, np.zeros(3), cfg, hw=(40, 64))
     # missing uncertainty file → error naming it
     (tmp_path / "render" / f"{sc.frames[0].name}.unc.npz").unlink()
     with pytest.raises(FileNotFoundError, match="unc.npz"):
