@@ -152,9 +152,21 @@ class UNeRF(nn.Module):
 
     def density(self, x: torch.Tensor, backend: str = "taichi") -> torch.Tensor:
         """[S, 3] world positions -> [S] densities (1/m)."""
+        return self.density_and_geo(x, backend)[0]
+
+    def density_and_geo(self, x: torch.Tensor, backend: str = "taichi") -> tuple[torch.Tensor, torch.Tensor]:
+        """[S, 3] world positions -> densities [S] and geometry features [S, geo_dim]."""
+        h = self.encode(x, backend)
         with self._autocast():
-            raw = self.density_mlp(self.encode(x, backend))
-        return trunc_exp(raw[:, 0].float())
+            out = self.density_mlp(h)
+        return trunc_exp(out[:, 0].float()), out[:, 1:]
+
+    def color(self, geo: torch.Tensor, dir_feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Geometry features [S, geo_dim] + SH direction features [S, sh_degree**2] ->
+        rgb [S, 3] in (0, 1) and per-sample colour variance [S] (> svar_floor)."""
+        with self._autocast():
+            c = self.color_mlp(torch.cat([geo, dir_feat.to(geo.dtype)], dim=-1)).float()
+        return torch.sigmoid(c[:, :3]), F.softplus(c[:, 3]) + self.cfg.svar_floor
 
     def forward(self, x: torch.Tensor, dir_feat: torch.Tensor, backend: str = "taichi"):
         """Evaluate the field.
@@ -166,14 +178,8 @@ class UNeRF(nn.Module):
         Returns:
             sigma [S], rgb [S, 3] in (0, 1), svar [S] (> svar_floor).
         """
-        h = self.encode(x, backend)
-        with self._autocast():
-            out = self.density_mlp(h)
-            c = self.color_mlp(torch.cat([out[:, 1:], dir_feat.to(out.dtype)], dim=-1))
-        out, c = out.float(), c.float()
-        sigma = trunc_exp(out[:, 0])
-        rgb = torch.sigmoid(c[:, :3])
-        svar = F.softplus(c[:, 3]) + self.cfg.svar_floor
+        sigma, geo = self.density_and_geo(x, backend)
+        rgb, svar = self.color(geo, dir_feat)
         return sigma, rgb, svar
 
     def config_dict(self) -> dict:
@@ -222,14 +228,23 @@ def render_rays(
         jitter=jitter, guide_t=guide_t, guide_std=march.guide_std, guide_k=march.guide_k,
         guide_step=march.guide_step if guide_t is not None else None, backend=backend,
     )
-    if prune and samples.n_samples:
-        # density-only pass without gradients: drop samples behind each ray's termination
-        with torch.no_grad():
-            sig = model.density(samples.positions, backend)
-        keep = transmittance_cutoff(sig.contiguous(), samples.deltas, samples.packed_info, t_thresh=march.t_thresh)
-        samples = truncate_samples(samples, keep)
     ray_sh = sh_encode(dirs, model.cfg.sh_degree)  # per ray, gathered per sample
-    sigma, rgb, svar = model(samples.positions, ray_sh[samples.ray_indices.long()], backend=backend)
+    if prune and samples.n_samples and not torch.is_grad_enabled():
+        # inference: one density pass over all samples, colour only for those before termination
+        sigma, geo = model.density_and_geo(samples.positions, backend)
+        keep = transmittance_cutoff(sigma.contiguous(), samples.deltas, samples.packed_info, t_thresh=march.t_thresh)
+        samples, kept = truncate_samples(samples, keep, return_mask=True)
+        sigma, geo = sigma[kept], geo[kept]
+        rgb, svar = model.color(geo, ray_sh[samples.ray_indices.long()])
+    else:
+        if prune and samples.n_samples:
+            # density-only pass without gradients: drop samples behind each ray's termination
+            with torch.no_grad():
+                sig = model.density(samples.positions, backend)
+            keep = transmittance_cutoff(sig.contiguous(), samples.deltas, samples.packed_info,
+                                        t_thresh=march.t_thresh)
+            samples = truncate_samples(samples, keep)
+        sigma, rgb, svar = model(samples.positions, ray_sh[samples.ray_indices.long()], backend=backend)
     C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
                                 samples.packed_info, t_thresh=march.t_thresh, backend=backend)
     return RayBundleOutput(C, Vc, z, Vz, O, samples.n_samples)

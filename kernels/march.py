@@ -411,24 +411,29 @@ def march_rays_torch(
                          dirs[rr].contiguous())
 
 
-def truncate_samples(samples: PackedSamples, keep: torch.Tensor) -> PackedSamples:
+def truncate_samples(samples: PackedSamples, keep: torch.Tensor, return_mask: bool = False):
     """Keep the first ``keep[r]`` samples of every ray r (clamped to its count) and repack.
 
     Args:
         samples: packed samples of R rays.
         keep: [R] integer counts.
+        return_mask: also return the [S] bool mask of kept input samples.
+
+    Returns:
+        the repacked :class:`PackedSamples` (and the mask).
     """
     info = samples.packed_info.long()
     n_rays = info.shape[0]
     check_tensor("keep", keep, shape=(n_rays,))
     if samples.n_samples == 0:
-        return samples
+        return (samples, torch.zeros(0, dtype=torch.bool)) if return_mask else samples
     count = torch.minimum(info[:, 1], keep.long().clamp(min=0))
     r = samples.ray_indices.long()
     local = torch.arange(samples.n_samples, device=r.device) - info[r, 0]
     mask = local < count[r]
     starts = torch.cumsum(count, 0) - count
     packed_info = torch.stack([starts, count], 1).to(torch.int32).contiguous()
-    return PackedSamples(packed_info, samples.ray_indices[mask].contiguous(), samples.t[mask].contiguous(),
-                         samples.deltas[mask].contiguous(), samples.positions[mask].contiguous(),
-                         samples.dirs[mask].contiguous())
+    out = PackedSamples(packed_info, samples.ray_indices[mask].contiguous(), samples.t[mask].contiguous(),
+                        samples.deltas[mask].contiguous(), samples.positions[mask].contiguous(),
+                        samples.dirs[mask].contiguous())
+    return (out, mask) if return_mask else out
