@@ -60,7 +60,7 @@ class FitConfig:
     every: int = 1  # every k-th frame of the split (few-view setting)
     downscale: int = 1  # image downscale factor
     eval_split: str = "test"  # held-out split for previews and eval
-    iters: int = 2000  # optimisation steps
+    iters: int = 500  # optimisation steps
     batch_rays: int = 4096  # rays per step
     seed: int = 0
     backend: str = "taichi"  # "taichi" kernels or their "torch" twins
@@ -70,7 +70,7 @@ class FitConfig:
     adam_eps: float = 1e-15  # hash grids need a tiny epsilon (rare table rows)
     weight_decay_mlp: float = 1e-6
     zeta: float = 0.5  # beta-NLL exponent of the colour term (0 = plain NLL, 1 = MSE-like)
-    zeta_depth: float = 0.5  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
+    zeta_depth: float = 1.0  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
@@ -458,7 +458,7 @@ def register_cli(sub) -> None:
     p = sub.add_parser("fit", help="train U-NeRF on a posed RGB-D scene")
     p.add_argument("scene", nargs="?", default=None, help="scene folder (default: the built-in demo scene)")
     p.add_argument("--out", help="run folder (default runs/fit)")
-    p.add_argument("--iters", type=int, help="optimisation steps (default 2000)")
+    p.add_argument("--iters", type=int, help="optimisation steps (default 500)")
     p.add_argument("--downscale", type=int, help="image downscale factor")
     p.add_argument("--split", help="training split (default train)")
     p.add_argument("--every", type=int, help="use every k-th frame of the split")

@@ -43,9 +43,9 @@ class FieldConfig:
     log2_table_size: int = 19  # rows per level (at most 2**T)
     base_resolution: int = 16  # coarsest grid resolution over the AABB
     finest_resolution: int = 1024  # finest grid resolution over the AABB
-    hidden: int = 64  # density MLP width
+    hidden: int = 32  # density MLP width (64 cost ~1.5x per step for no measured gain on the demo)
     geo_dim: int = 15  # geometry features passed to the color MLP
-    color_hidden: int = 64  # color MLP width
+    color_hidden: int = 32  # color MLP width
     sh_degree: int = 4  # spherical-harmonics degree of the view-direction encoding (deg**2 dims)
     svar_floor: float = 1e-4  # floor of the per-sample color variance
     bf16: str = "off"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
@@ -72,11 +72,11 @@ class MarchConfig:
 
     near: float = 0.05  # closest sample
     far: float = 20.0  # farthest sample (the AABB clips further)
-    step: float = 0.01  # marching step outside the depth-guide interval
+    step: float = 0.02  # marching step outside the depth-guide interval
     max_samples: int = 256  # cap per ray
     guide_k: float = 2.5  # depth-guided interval: measured depth +- k * std
     guide_std: float = 0.015  # std of the measured depth (m)
-    guide_step: float = 0.005  # marching step inside the guide interval
+    guide_step: float = 0.01  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
 
 
