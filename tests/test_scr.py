@@ -41,8 +41,8 @@ def demo(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(demo, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "ev"
-    # 4 frames, no augmentation: a tiny net starts fitting them within 150 steps (user CPU ≈ 15 s)
-    cfg = TrainConfig(scene=str(demo), out=str(run), steps=150, seed=0, aug_rotation_deg=0, aug_scale=1.0,
+    # 4 frames, no augmentation: a tiny net starts fitting them within 300 steps (150 were too few for the NIG loss)
+    cfg = TrainConfig(scene=str(demo), out=str(run), steps=300, seed=0, aug_rotation_deg=0, aug_scale=1.0,
                       aug_brightness=0, aug_contrast=0, **{**TINY, "every": 6})
     run_train(cfg)
     return run, cfg
@@ -196,11 +196,11 @@ def test_tiny_training_lowers_coordinate_error(trained, demo):
     untrained = SCRNet(NetConfig(width=16, head_width=32, coord_scale=net.cfg.coord_scale)).eval()
     before = _median_train_error(untrained, ckpt, frames)
     after = _median_train_error(net, ckpt, frames)
-    assert after < 0.9 * before, (before, after)  # 150 tiny steps: ≈ 2.08 m → 1.69 m measured
-    assert ckpt["step"] == 150 and ckpt["final"]
-    assert json.loads((run / "config.json").read_text())["steps"] == 150
+    assert after < 0.9 * before, (before, after)  # 300 tiny steps: 2.08 m → 1.37 m measured
+    assert ckpt["step"] == 300 and ckpt["final"]
+    assert json.loads((run / "config.json").read_text())["steps"] == 300
     hist = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines()]
-    assert hist[-1]["step"] == 150
+    assert hist[-1]["step"] == 300
 
 
 def test_resume_and_finetune(trained, tmp_path):
@@ -210,9 +210,9 @@ def test_resume_and_finetune(trained, tmp_path):
 
     run2 = tmp_path / "resumed"
     shutil.copytree(run, run2)
-    run_train(replace(cfg, out=str(run2), steps=155, resume=True))
+    run_train(replace(cfg, out=str(run2), steps=305, resume=True))
     _, ck2 = load_checkpoint(run2)
-    assert ck2["step"] == 155
+    assert ck2["step"] == 305
     # finetune: new run initialised from the trained weights, same scene centre
     run_train(replace(cfg, out=str(tmp_path / "ft"), steps=3, init=str(run)))
     _, ck3 = load_checkpoint(tmp_path / "ft")
