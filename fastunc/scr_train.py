@@ -2,7 +2,8 @@
 
 Targets are scene coordinates back-projected from depth and pose (:func:`fastunc.geometry.backproject`),
 sampled at the output cells' pixels (stride 8) and expressed relative to the scene centre (m).
-Real frames weigh 1; rendered views (``--extra RENDER_DIR``, the render stage's output) are
+Real frames weigh 1; rendered views (``--extra RENDER_DIR``, the render stage's output, or
+``--extra SELECTION.json``, the views ``fastunc select`` chose from one) are
 masked where the U-NeRF colour/depth variance is over a threshold and otherwise weighted by
 ``κ = exp(−2 (σ²_c + σ²_z))``.
 
@@ -33,7 +34,7 @@ from tqdm import tqdm
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
-from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png
+from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json
 from .scene import downscale_frame, load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
@@ -44,6 +45,7 @@ __all__ = [
     "ViewTargets",
     "frame_targets",
     "load_render_views",
+    "extra_source",
     "load_frames",
     "load_checkpoint",
     "save_checkpoint",
@@ -73,7 +75,7 @@ class TrainConfig:
     split: str = "train"  # split of the scene to train on
     every: int = 4  # use every K-th frame of the split
     downscale: int = 2  # image downscale factor (2: 640×480 → 320×240)
-    extra: list[str] = field(default_factory=list)  # render-stage folders of rendered views to add
+    extra: list[str] = field(default_factory=list)  # render folders or `fastunc select` files of views to add
     loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
     lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
     steps: int = 6000  # optimiser steps (the LR schedule spans them)
@@ -170,7 +172,7 @@ def load_frames(scene: str | Path, split: str, every: int, downscale: int):
 
 
 def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig,
-                      hw: tuple[int, int] | None = None) -> list[ViewTargets]:
+                      hw: tuple[int, int] | None = None, names: list[str] | None = None) -> list[ViewTargets]:
     """Rendered views of the render stage, with ignore masks and κ weights.
 
     ``render_dir`` is a frames-layout scene (``frame-XXXXXX.color.png``, ``.depth.png``, ``.pose.txt``,
@@ -184,11 +186,12 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
         hw: (H, W) of the real training frames; renders at an integer multiple of it are downscaled
             to it (RGB area-averaged, depth as :func:`fastunc.scene.downscale_frame`, variances and
             opacity area-averaged). ``None``: keep the render resolution.
+        names: load only these views (frame names, e.g. ``frame-000003``); ``None``: all.
     """
     root = Path(render_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--extra: render folder not found: {root}")
-    sc = load_scene(root)
+    sc = load_scene(root, names=names)
     views = []
     for fr in sc.frames:
         unc_path = _find_unc(root, fr.name)
@@ -207,6 +210,24 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
     log.info("extra: %d rendered views from %s (%.0f %% of pixels kept)", len(views), root,
              100.0 * np.mean([(v.weight > 0).mean() for v in views]))
     return views
+
+
+def extra_source(entry: str | Path) -> tuple[Path, list[str] | None]:
+    """What one ``--extra`` entry names: ``(render folder, view names or None for all)``.
+
+    An entry is either a render-stage folder (all its views) or a selection file written by
+    ``fastunc select`` (``*.json`` with ``render_dir`` — relative paths are relative to the file's
+    folder — and ``selected_frames``, the chosen view names).
+    """
+    p = Path(entry)
+    if p.is_dir() or p.suffix != ".json":
+        return p, None
+    sel = read_json(p)
+    if "render_dir" not in sel or not isinstance(sel.get("selected_frames"), list):
+        raise ValueError(f"--extra {p}: not a selection file of `fastunc select` (needs render_dir and "
+                         "selected_frames)")
+    root = Path(sel["render_dir"])
+    return (root if root.is_absolute() else p.parent / root), [str(n) for n in sel["selected_frames"]]
 
 
 def _render_factor(render_hw: tuple[int, int], hw: tuple[int, int] | None, root: Path) -> int:
@@ -409,7 +430,8 @@ def run_train(cfg: TrainConfig) -> Path:
     center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
     views = [frame_targets(f, center) for f in frames]
     for d in cfg.extra:
-        views += load_render_views(d, center, cfg, hw=frames[0].hw)
+        root, names = extra_source(d)
+        views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names)
     t_data = time.perf_counter() - t0
     log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
              t_data, np.round(center, 3).tolist())
@@ -581,8 +603,9 @@ def register_cli(subparsers) -> None:
     t.add_argument("--split", default=d.split)
     t.add_argument("--every", type=int, default=d.every, help="every K-th frame (default %(default)s)")
     t.add_argument("--downscale", type=int, default=d.downscale, help="image downscale (default %(default)s)")
-    t.add_argument("--extra", action="append", metavar="RENDER_DIR",
-                   help="add rendered views (render-stage folder with .unc.npz); repeatable")
+    t.add_argument("--extra", action="append", metavar="RENDER_DIR|SELECTION.json",
+                   help="add rendered views: a render-stage folder (all views) or a `fastunc select` "
+                   "selection file (its selected views); repeatable")
     t.add_argument("--loss", choices=("evidential", "l1"), default=d.loss)
     t.add_argument("--lam", type=float, default=d.lam, help="NIG evidence regulariser λ")
     t.add_argument("--steps", type=int, default=d.steps)
