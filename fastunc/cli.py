@@ -23,6 +23,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.bench",
     "fastunc.scr_train",
     "fastunc.localize",
+    "fastunc.select",
+    "fastunc.pipeline",  # pipeline and demo
 )
 
 

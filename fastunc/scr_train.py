@@ -191,6 +191,9 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
     root = Path(render_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--extra: render folder not found: {root}")
+    if names is not None and not names:
+        log.warning("extra: no views chosen from %s", root)
+        return []
     sc = load_scene(root, names=names)
     views = []
     for fr in sc.frames:

@@ -1,0 +1,580 @@
+"""``fastunc pipeline SCENE``: the whole method, stage after stage, resumable, with one report.
+
+Stages (paper Sec. III and IV), each writing into the run folder ``RUN``::
+
+    fit         U-NeRF on every K-th real training frame           RUN/fit/          (fastunc.fit)
+    candidates  candidate novel-view poses                         RUN/candidates.txt (fastunc.candidates)
+    render      RGB-D + colour/depth uncertainty per candidate     RUN/render/       (fastunc.render_views)
+    scr         E-SCRNet on the real frames                        RUN/scr/          (fastunc.scr_train)
+    select      prune by render uncertainty, keep k by epistemic   RUN/select/       (fastunc.select)
+    finetune    E-SCRNet from RUN/scr on real ∪ selected (κ)       RUN/finetune/     (fastunc.scr_train)
+    localize    RANSAC-PnP on the test split, both nets            RUN/localize/{real,finetuned}/
+
+then ``RUN/report.md``, ``RUN/report.json`` and ``RUN/figures/`` (the selected views with their
+uncertainty maps, error CDFs of both nets, the finetuned net's trajectory), with each stage's wall
+time.  The report is rewritten on every invocation (it is cheap).
+
+Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exists; the marker is
+written atomically after all of the stage's outputs (which are themselves written atomically by the
+stage modules), so an interrupted stage never looks complete.  On a re-run a complete stage is
+skipped unless (a) its settings changed (the marker records them: the stage's config section and the
+top-level values it uses), (b) a stage it depends on ran in this invocation, or (c) ``redo`` names
+it; then its outputs are removed and it runs again.  An interrupted stage (``stages/<stage>.started.json``
+without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
+from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
+render ← fit, candidates; select ← render, scr; finetune ← scr, select; localize ← scr, finetune.
+
+Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): top-level ``scene``,
+``every``, ``k``, ``downscale`` and one table per stage, holding fields of that stage's config
+(``[fit]`` = :class:`fastunc.fit.FitConfig` with ``[fit.field]`` / ``[fit.march]``,
+``[candidates]`` = :class:`~fastunc.candidates.CandidateConfig`, ``[render]`` =
+:class:`~fastunc.render_views.RenderConfig` (``[render.march]``), ``[scr]`` and ``[finetune]`` =
+:class:`~fastunc.scr_train.TrainConfig` (finetune starts from the ``[scr]`` values), ``[select]`` =
+:class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localize.LocalizeConfig`).
+Paths and the fields the pipeline sets itself (scene, out, every, downscale, extra, init, ...) are
+refused in the tables.  Command-line flags override the file.  Unless set, the candidate count is
+``2 k`` and the selection's pixel thresholds are the finetune stage's (so "reliable" means the same
+in both).
+
+``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
+absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+
+__all__ = ["PipelineConfig", "STAGES", "STAGE_FUNCS", "DEMO_SETTINGS", "run_pipeline", "run_demo",
+           "result_table", "register_cli"]
+
+log = logging.getLogger(__name__)
+
+#: Stage name -> the stages whose outputs it reads, in running order.
+STAGES: dict[str, tuple[str, ...]] = {
+    "fit": (),
+    "candidates": ("fit",),
+    "render": ("fit", "candidates"),
+    "scr": (),
+    "select": ("render", "scr"),
+    "finetune": ("scr", "select"),
+    "localize": ("scr", "finetune"),
+}
+#: Outputs of each stage relative to RUN (removed before a stale stage runs again).
+OUTPUTS: dict[str, tuple[str, ...]] = {
+    "fit": ("fit",), "candidates": ("candidates.txt", "candidates.json"), "render": ("render",),
+    "scr": ("scr",), "select": ("select",), "finetune": ("finetune",), "localize": ("localize",),
+}
+SECTIONS = tuple(STAGES)
+#: Fields a stage table may not set: the pipeline sets them (paths, the few-view setting, chaining).
+_FORBIDDEN = {
+    "fit": ("scene", "out", "every", "downscale"),
+    "candidates": (),
+    "render": ("run", "candidates", "split", "out", "force"),
+    "scr": ("scene", "out", "every", "downscale", "extra", "init", "resume"),
+    "select": ("render_dir", "scr_run", "out", "k"),
+    "finetune": ("scene", "out", "every", "downscale", "extra", "init", "resume"),
+    "localize": ("run", "scene", "out"),
+}
+#: Top-level settings each stage depends on (with its own table; select also reads [finetune]).
+_USES = {"fit": ("scene", "every", "downscale"), "candidates": ("k",), "render": (),
+         "scr": ("scene", "every", "downscale"), "select": ("k",), "finetune": ("scene", "every", "downscale"),
+         "localize": ("scene",)}
+_SECTIONS_USED = {"select": ("select", "finetune"), "finetune": ("scr", "finetune")}
+
+
+@dataclass
+class PipelineConfig:
+    """``fastunc pipeline``: top-level settings and one dict of stage-config fields per stage."""
+
+    scene: str = ""  # scene folder (anything fastunc.scene.load_scene reads)
+    out: str = "runs/pipeline"  # run folder
+    every: int = 4  # few-view setting: every K-th frame of the training split (U-NeRF and E-SCRNet)
+    k: int = 100  # rendered views to select (paper: 100 for 7-Scenes)
+    downscale: int = 1  # image downscale of U-NeRF and E-SCRNet (renders are at the fit's resolution)
+    fit: dict = field(default_factory=dict)  # FitConfig fields
+    candidates: dict = field(default_factory=dict)  # CandidateConfig fields (n defaults to 2 k)
+    render: dict = field(default_factory=dict)  # RenderConfig fields
+    scr: dict = field(default_factory=dict)  # TrainConfig fields, E-SCRNet on the real frames
+    select: dict = field(default_factory=dict)  # SelectConfig fields
+    finetune: dict = field(default_factory=dict)  # TrainConfig fields over [scr]'s, finetuning
+    localize: dict = field(default_factory=dict)  # LocalizeConfig fields
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "config") -> "PipelineConfig":
+        """Build from a (partial) dict; unknown keys raise ValueError naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"{where}: unknown option(s) {bad}; top-level options are scene, out, every, k, "
+                             f"downscale, and the tables {list(SECTIONS)}")
+        for s in SECTIONS:
+            if s in d and not isinstance(d[s], dict):
+                raise ValueError(f"{where}: {s!r} must be a table/object of {s} settings")
+        return cls(**copy.deepcopy(d))
+
+    def merged(self, other: dict) -> "PipelineConfig":
+        """A copy with ``other``'s top-level values and table entries laid over this one's."""
+        d = asdict(self)
+        for k, v in other.items():
+            d[k] = {**d[k], **v} if k in SECTIONS and isinstance(v, dict) else v
+        return PipelineConfig.from_dict(d)
+
+    def validate(self) -> "PipelineConfig":
+        if not self.scene:
+            raise ValueError("pipeline: no scene given")
+        for name in ("every", "k", "downscale"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {getattr(self, name)}")
+        stage_configs(self)  # every table builds
+        return self
+
+
+# ----------------------------------------------------------------------------------------------
+# stage configs
+
+
+def _fields(cls, d: dict, where: str, forbidden: tuple[str, ...]) -> dict:
+    names = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(d) - names)
+    if bad:
+        raise ValueError(f"{where}: unknown option(s) {bad}")
+    set_here = sorted(set(d) & set(forbidden))
+    if set_here:
+        raise ValueError(f"{where}: {set_here} are set by the pipeline (use the top-level options)")
+    return dict(d)
+
+
+def stage_configs(cfg: PipelineConfig) -> dict:
+    """The config object of every stage, with the pipeline's paths and chaining filled in."""
+    from .candidates import CandidateConfig
+    from .fit import FitConfig
+    from .localize import LocalizeConfig
+    from .render_views import RenderConfig
+    from .scr_train import TrainConfig
+    from .select import SelectConfig
+    from .unerf import MarchConfig
+
+    run = Path(cfg.out)
+    common = {"every": int(cfg.every), "downscale": int(cfg.downscale)}
+    d = _fields(FitConfig, cfg.fit, "[fit]", _FORBIDDEN["fit"])
+    fit = FitConfig.from_dict({**d, "scene": cfg.scene, "out": str(run / "fit"), **common}, where="[fit]").validate()
+    d = _fields(CandidateConfig, cfg.candidates, "[candidates]", ())
+    cand = CandidateConfig(**{"n": 2 * int(cfg.k), **d}).validate()
+    d = _fields(RenderConfig, cfg.render, "[render]", _FORBIDDEN["render"])
+    if isinstance(d.get("march"), dict):
+        d["march"] = MarchConfig(**d["march"])
+    if d.get("depth_range") is not None:
+        d["depth_range"] = tuple(d["depth_range"])
+    render = RenderConfig(run=str(run / "fit"), candidates=str(run / "candidates.txt"), out=str(run / "render"),
+                          **d).validate()
+    scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
+    scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
+    ft_d = _fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])
+    sel_file = run / "select" / "selection.json"
+    finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
+                           extra=[str(sel_file)], init=str(run / "scr"))
+    d = _fields(SelectConfig, cfg.select, "[select]", _FORBIDDEN["select"])
+    d = {"pixel_max_color_var": finetune.max_color_var, "pixel_max_depth_var": finetune.max_depth_var,
+         "pixel_min_opacity": finetune.min_opacity, **d}
+    select = SelectConfig(render_dir=str(run / "render"), scr_run=str(run / "scr"), k=int(cfg.k),
+                          out=str(sel_file), **d)
+    d = _fields(LocalizeConfig, cfg.localize, "[localize]", _FORBIDDEN["localize"])
+    loc = {name: LocalizeConfig(run=str(run / src), scene=cfg.scene, out=str(run / "localize" / name), **d)
+           for name, src in (("real", "scr"), ("finetuned", "finetune"))}
+    return {"fit": fit, "candidates": cand, "render": render, "scr": scr, "select": select, "finetune": finetune,
+            "localize": loc}
+
+
+def _settings(cfg: PipelineConfig, stage: str) -> dict:
+    """What a stage's result depends on (recorded in its marker; a change re-runs the stage)."""
+    top = {k: getattr(cfg, k) for k in _USES[stage]}
+    if "scene" in top:
+        top["scene"] = str(Path(cfg.scene).resolve())
+    return json.loads(json.dumps({**top, **{s: getattr(cfg, s) for s in _SECTIONS_USED.get(stage, (stage,))}}))
+
+
+# ----------------------------------------------------------------------------------------------
+# stages: each takes (stage config, run folder) and returns a small JSON-able summary
+
+
+def _stage_fit(fc, run: Path) -> dict:
+    from .fit import fit
+
+    s = fit(fc, resume=(run / "fit" / "checkpoint.pt").is_file())
+    return {"iters": s["iters"], "train_seconds": s["train_seconds"], "train_frames": s["train_frames"],
+            "image_hw": s["image_hw"], "psnr": s["final"].get("psnr"), "depth_mae_m": s["final"].get("depth_mae_m")}
+
+
+def _stage_candidates(cc, run: Path) -> dict:
+    from .candidates import run_candidates
+
+    cands, _ = run_candidates(run / "fit", cc, out=run / "candidates.txt")
+    return {"n": len(cands.names), "proposals": cands.proposals, "rejected": cands.rejected}
+
+
+def _stage_render(rc, run: Path) -> dict:
+    from .render_views import render_views
+
+    return render_views(rc)["aggregate"]
+
+
+def _train(tc) -> dict:
+    from .scr_train import load_checkpoint, run_train
+
+    tc = dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file())
+    run_train(tc)
+    _, ck = load_checkpoint(tc.out)
+    return {"steps": int(ck["step"]), "train_seconds": float(ck["train_seconds"]), "n_views": int(ck["n_views"]),
+            "n_real": int(ck["n_real"]), "resumed": tc.resume}
+
+
+def _stage_scr(tc, run: Path) -> dict:
+    return _train(tc)
+
+
+def _stage_select(sc, run: Path) -> dict:
+    from .select import run_select
+
+    res = run_select(sc)
+    return {"counts": res["counts"], "score_range": res["score_range"], "selected_frames": res["selected_frames"]}
+
+
+def _stage_finetune(tc, run: Path) -> dict:
+    return _train(tc)
+
+
+def _stage_localize(lcs: dict, run: Path) -> dict:
+    from .localize import run_localize
+    from .scr_train import load_checkpoint, load_frames
+
+    first = next(iter(lcs.values()))
+    _, ck = load_checkpoint(first.run)
+    frames = load_frames(first.scene, first.split, first.every, int(ck["train_config"]["downscale"]))
+    return {name: run_localize(lc, frames=frames)["summary"] for name, lc in lcs.items()}
+
+
+#: Stage name -> function, looked up when the stage runs (tests replace entries).
+STAGE_FUNCS: dict[str, Callable] = {
+    "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_scr,
+    "select": _stage_select, "finetune": _stage_finetune, "localize": _stage_localize,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# markers and the runner
+
+
+def _marker(run: Path, stage: str, started: bool = False) -> Path:
+    return run / "stages" / (f"{stage}.started.json" if started else f"{stage}.json")
+
+
+def _read_marker(path: Path) -> dict | None:
+    try:
+        return read_json(path)
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def _remove_outputs(run: Path, stage: str) -> None:
+    for rel in OUTPUTS[stage]:
+        p = run / rel
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def _say(msg: str) -> None:
+    print(f"[pipeline] {msg}", file=sys.stderr, flush=True)
+
+
+def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = _say,
+                 ran_before: tuple[str, ...] = ()) -> dict:
+    """Run (or resume) every stage, then write the report; returns the report dict.
+
+    Args:
+        cfg: the pipeline config (``validate`` is called).
+        redo: stages to run again even if complete (their dependents follow).
+        progress: called with one line per stage event (default: ``[pipeline] ...`` on stderr).
+        ran_before: steps run just before (``"scene"``: the demo's scene generation), for the report.
+
+    Returns:
+        the report (as ``RUN/report.json``); ``report["stages"]`` says which stages ran or were skipped.
+    """
+    cfg.validate()
+    bad = sorted(set(redo) - set(STAGES))
+    if bad:
+        raise ValueError(f"redo: unknown stage(s) {bad}; stages are {list(STAGES)}")
+    run = Path(cfg.out)
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run / "pipeline.json", asdict(cfg))
+    configs = stage_configs(cfg)
+    t_all = time.perf_counter()
+    ran: set[str] = set(ran_before)
+    for i, (stage, deps) in enumerate(STAGES.items(), 1):
+        tag = f"{i}/{len(STAGES)} {stage}"
+        settings = _settings(cfg, stage)
+        done = _read_marker(_marker(run, stage))
+        started = _read_marker(_marker(run, stage, started=True))
+        why = None
+        if stage in redo:
+            why = "asked to redo"
+        elif any(d in ran for d in deps):
+            why = f"{', '.join(d for d in deps if d in ran)} ran again"
+        elif done is not None and done.get("settings") != settings:
+            why = "settings changed"
+        if done is not None and why is None:
+            progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran)")
+            continue
+        if why is None and started is not None and started.get("settings") != settings:
+            why = "settings changed since the interrupted run"
+        fresh = why is not None or started is None
+        if fresh:  # nothing of this stage's outputs is reused
+            _remove_outputs(run, stage)
+            had = done is not None or started is not None
+            progress(f"{tag}: {why}: running from scratch" if had and why else f"{tag}: running")
+        else:
+            progress(f"{tag}: resuming the interrupted run")
+        _marker(run, stage).unlink(missing_ok=True)
+        atomic_write_json(_marker(run, stage, started=True), {"stage": stage, "settings": settings})
+        t0 = time.perf_counter()
+        summary = STAGE_FUNCS[stage](configs[stage], run)
+        seconds = time.perf_counter() - t0
+        atomic_write_json(_marker(run, stage), {"stage": stage, "settings": settings, "seconds": seconds,
+                                                "resumed": not fresh, "finished": time.time(), "summary": summary})
+        _marker(run, stage, started=True).unlink(missing_ok=True)
+        ran.add(stage)
+        progress(f"{tag}: done in {seconds:.1f} s")
+    report = write_report(cfg, ran, time.perf_counter() - t_all)
+    progress(f"report: {run / 'report.md'}")
+    return report
+
+
+# ----------------------------------------------------------------------------------------------
+# report
+
+
+def _fmt_pair(a, b, digits=2) -> str:
+    return f"{a:.{digits}f}, {b:.{digits}f}" if np.isfinite([a, b]).all() else "n/a"
+
+
+def result_table(report: dict) -> str:
+    """The Markdown result table of a pipeline report (also what ``fastunc demo`` prints)."""
+    lines = ["| model | training data | median (cm, °) | mean (cm, °) | < 5 cm, 5° | < 10 cm, 10° | coord L1 (m) | "
+             "RANSAC (ms) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for row in report["results"]:
+        s = row["summary"]
+        lines.append(f"| {row['model']} | {row['data']} | {_fmt_pair(s['median_t_cm'], s['median_r_deg'])} | "
+                     f"{_fmt_pair(s['mean_t_cm'], s['mean_r_deg'])} | {s['acc_5cm_5deg']:.1f} % | "
+                     f"{s['acc_10cm_10deg']:.1f} % | {s['mean_coord_l1_m']:.3f} | {s['ransac_ms_mean']:.1f} |")
+    return "\n".join(lines)
+
+
+def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
+    """``RUN/report.{md,json}`` and ``RUN/figures/`` from the stage markers and outputs."""
+    from .localize import plot_cdf
+
+    run = Path(cfg.out)
+    markers = {s: _read_marker(_marker(run, s)) or {} for s in ("scene", *STAGES)}
+    sel = read_json(run / "select" / "selection.json")
+    loc = {name: read_json(run / "localize" / name / "report.json") for name in ("real", "finetuned")}
+    scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
+    n_real = scr_m["n_real"]
+    n_sel = len(sel["selected_frames"])
+    results = [
+        {"model": "E-SCRNet", "data": f"{n_real} real frames ({scr_m['steps']} steps)", "summary": loc["real"]["summary"]},
+        {"model": "E-SCRNet finetuned", "data": f"real ∪ {n_sel} selected rendered views (+{ft_m['steps']} steps)",
+         "summary": loc["finetuned"]["summary"]},
+    ]
+    figs = run / "figures"
+    curves = {f"{r['model']}": (np.array([f["t_err_m"] for f in loc[n]["frames"]], float),
+                                np.array([f["r_err_deg"] for f in loc[n]["frames"]], float))
+              for r, n in zip(results, ("real", "finetuned"))}
+    plot_cdf(figs / "cdf.png", curves)
+    for src, dst in ((run / "localize" / "finetuned" / "trajectory.png", "trajectory.png"),
+                     (run / "select" / "selection.png", "selected_views.png")):
+        if src.is_file():
+            atomic_write_bytes(figs / dst, src.read_bytes())
+    stages = [{"stage": s, "status": "ran" if s in ran else "skipped",
+               "seconds": float(markers[s].get("seconds", math.nan))} for s in ("scene", *STAGES) if markers[s]]
+    report = {
+        "scene": cfg.scene, "run": str(run), "config": asdict(cfg), "results": results,
+        "fit": markers["fit"].get("summary", {}), "candidates": markers["candidates"].get("summary", {}),
+        "render": {k: markers["render"].get("summary", {}).get(k) for k in
+                   ("n_views", "image_hw", "rays_per_s", "mean_color_var_mean", "mean_depth_var_mean")},
+        "selection": {"policy": sel["policy"], "k": sel["k"], "counts": sel["counts"],
+                      "score_range": sel["score_range"], "selected_frames": sel["selected_frames"]},
+        "stages": stages,
+        "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
+        "this_invocation_seconds": seconds,
+    }
+    atomic_write_json(run / "report.json", report)
+    atomic_write_text(run / "report.md", _report_md(report))
+    return report
+
+
+def _report_md(r: dict) -> str:
+    c = r["config"]
+    f, sel, cand, ren = r["fit"], r["selection"], r["candidates"], r["render"]
+    pruned = ", ".join(f"{n} {k}" for k, n in sel["counts"]["pruned"].items() if n) or "none"
+    lo, hi = sel["score_range"]["selected"]
+    slo, shi = sel["score_range"]["scored"]
+    lines = [
+        f"# fastunc pipeline: {Path(r['scene']).name}",
+        "",
+        f"- scene `{r['scene']}`, run folder `{r['run']}`",
+        f"- few-view: every K-th training frame, K = {c['every']}; image downscale {c['downscale']}",
+        f"- U-NeRF: {f.get('train_frames')} frames at {f.get('image_hw', ['?', '?'])[1]}x{f.get('image_hw', ['?', '?'])[0]}, "
+        f"{f.get('iters')} iterations, train PSNR {f.get('psnr') or math.nan:.2f} dB, depth MAE "
+        f"{100 * (f.get('depth_mae_m') or math.nan):.1f} cm",
+        f"- candidates: {cand.get('n')} poses from {cand.get('proposals')} proposals (rejected {cand.get('rejected')}); "
+        f"rendered at {ren.get('image_hw', ['?', '?'])[1]}x{ren.get('image_hw', ['?', '?'])[0]}",
+        f"- selection ({sel['policy']} policy, k = {sel['k']}): {sel['counts']['selected']} of "
+        f"{sel['counts']['views']} views kept; pruned: {pruned}; epistemic score of the scored views "
+        f"{slo:.3g}..{shi:.3g}, of the selected {lo:.3g}..{hi:.3g}",
+        "",
+        "## Localization (test split)",
+        "",
+        result_table(r),
+        "",
+        "![error CDFs](figures/cdf.png)",
+        "",
+        "![trajectory of the finetuned net](figures/trajectory.png)",
+        "",
+        "## Selected views",
+        "",
+        "RGB, colour σ, depth σ (0..0.3), κ weight (black = ignored pixel), E-SCRNet epistemic uncertainty "
+        "(log scale); full list in `select/selection.csv`.",
+        "",
+        "![selected views](figures/selected_views.png)",
+        "",
+        "## Wall time per stage",
+        "",
+        "| stage | this invocation | seconds |",
+        "| --- | --- | ---: |",
+    ]
+    lines += [f"| {s['stage']} | {s['status']} | {s['seconds']:.1f} |" for s in r["stages"]]
+    lines += [f"| **all stages** | | **{r['total_stage_seconds']:.1f}** |", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# demo
+
+#: ``fastunc demo``: settings over the pipeline defaults, sized for ≤ 10 minutes on two cores.
+DEMO_SETTINGS: dict = {
+    "every": 4,  # 30 of the 120 training frames
+    "k": 16,
+    "fit": {"iters": 500},
+    "candidates": {"n": 48},
+    "render": {},
+    "scr": {"steps": 1500, "ckpt_every": 500},
+    "finetune": {"steps": 750, "lr": 5e-4},
+    "select": {},
+    "localize": {},
+}
+
+
+def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[str, ...] = (),
+             progress: Callable[[str], None] = _say) -> dict:
+    """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent."""
+    from .demo_scene import make_demo_scene
+
+    config = dict(config or {})
+    bad = sorted({"scene", "out"} & set(config))
+    if bad:
+        raise ValueError(f"demo: {bad} cannot be configured (the scene is OUT/scene; choose OUT with --out)")
+    run = Path(out)
+    scene = run / "scene"
+    cfg = PipelineConfig(scene=str(scene), out=str(run)).merged(DEMO_SETTINGS).merged(config)
+    cfg.validate()  # bad settings fail before minutes of work
+    ran = ()
+    if not (scene / "scene.json").is_file():
+        progress("0 scene: generating the demo scene")
+        t0 = time.perf_counter()
+        make_demo_scene(scene)
+        atomic_write_json(_marker(run, "scene"), {"stage": "scene", "seconds": time.perf_counter() - t0})
+        ran = ("scene",)
+    else:
+        progress("0 scene: demo scene present, reused")
+    return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+
+def _file_config(path: str | None) -> dict:
+    from .fit import read_config_file
+
+    return read_config_file(path) if path else {}
+
+
+def _flags(args) -> dict:
+    return {k: v for k, v in (("every", args.every), ("k", args.k), ("downscale", args.downscale)) if v is not None}
+
+
+def _pipeline_cli(args) -> int:
+    d = _file_config(args.config)
+    cfg = PipelineConfig.from_dict(d, where=args.config or "config").merged(_flags(args))
+    if args.scene is not None:
+        cfg.scene = args.scene
+    if args.out is not None:
+        cfg.out = args.out
+    report = run_pipeline(cfg, redo=tuple(args.redo or ()))
+    print(result_table(report))
+    print(f"report: {Path(cfg.out) / 'report.md'}")
+    return 0
+
+
+def _demo_cli(args) -> int:
+    t0 = time.perf_counter()
+    config = _file_config(args.config)
+    PipelineConfig.from_dict(config, where=args.config or "config")  # unknown keys fail here
+    report = run_demo(args.out, config={**config, **_flags(args)}, redo=tuple(args.redo or ()))
+    print(result_table(report))
+    print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
+          f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+def _common(p) -> None:
+    p.add_argument("--every", type=int, help="few-view: every K-th training frame")
+    p.add_argument("-k", dest="k", type=int, help="rendered views to select")
+    p.add_argument("--downscale", type=int, help="image downscale of U-NeRF and E-SCRNet")
+    p.add_argument("--config", help="JSON or TOML file: top-level options and one table per stage")
+    p.add_argument("--redo", action="append", choices=list(STAGES), metavar="STAGE",
+                   help=f"run this stage again even if complete (repeatable; one of {', '.join(STAGES)})")
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("pipeline", help="fit → candidates → render → E-SCRNet → select → finetune → localize, "
+                       "resumable, with a report",
+                       description="Run the whole method on a scene; each stage is skipped when its output is "
+                       "complete (see fastunc/pipeline.py). Writes RUN/report.md, report.json and figures/.")
+    p.add_argument("scene", nargs="?", default=None, metavar="SCENE", help="scene folder (or set scene in --config)")
+    p.add_argument("--out", help="run folder (default runs/pipeline)")
+    _common(p)
+    p.set_defaults(func=_pipeline_cli)
+
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 10 minutes on 2 cores)",
+                       description="Generate the demo scene into OUT/scene (if absent), run the pipeline on it "
+                       "and print the result table.")
+    d.add_argument("--out", default="runs/demo", help="run folder (default %(default)s)")
+    _common(d)
+    d.set_defaults(func=_demo_cli)

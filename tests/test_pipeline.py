@@ -1,0 +1,128 @@
+"""``fastunc pipeline``: end to end on a tiny demo scene (64x48, 12 training frames, a few dozen steps
+everywhere), resuming after an interrupted stage without redoing finished ones, re-running what
+changed settings touch, config files and bad input."""
+
+import json
+
+import pytest
+
+from fastunc import pipeline as pl
+from fastunc.cli import main
+from fastunc.demo_scene import make_demo_scene
+from fastunc.pipeline import PipelineConfig, run_pipeline
+
+TINY = {
+    "every": 3,  # 4 of 12 training frames
+    "k": 3,
+    "fit": {"iters": 60, "batch_rays": 1024, "grid_resolution": 48, "grid_warmup": 30, "grid_update_every": 20,
+            "lr": 3e-2, "warmup_iters": 5, "lambda_depth": 1.0, "log_every": 20,
+            "field": {"n_levels": 8, "log2_table_size": 14, "base_resolution": 8, "finest_resolution": 128},
+            "march": {"step": 0.02, "guide_step": 0.01, "max_samples": 128}},
+    "candidates": {"n": 6},
+    "render": {"previews": False},
+    # one torch thread: a net this small gains nothing from two, and on a busy machine two threads
+    # wait on each other (measured: 4 ms vs 0.5 s per step under load)
+    "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "log_every": 10, "threads": 1},
+    "finetune": {"steps": 20},
+    "select": {"threads": 1},
+    "localize": {"iterations": 200, "threads": 1},
+}
+
+
+class Boom(RuntimeError):
+    pass
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_demo_scene(tmp_path_factory.mktemp("pipe") / "scene", width=64, height=48, n_train=12, n_test=3,
+                           supersample=1)
+
+
+def _cfg(scene, out, **over):
+    return PipelineConfig.from_dict({**TINY, "scene": str(scene), "out": str(out)}).merged(over)
+
+
+def _status(report):
+    return {s["stage"]: s["status"] for s in report["stages"]}
+
+
+def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    lines = []
+    real_finetune = pl.STAGE_FUNCS["finetune"]
+
+    def interrupted(tc, run):
+        raise Boom("interrupted")
+
+    monkeypatch.setitem(pl.STAGE_FUNCS, "finetune", interrupted)
+    with pytest.raises(Boom):
+        run_pipeline(_cfg(scene, out), progress=lines.append)
+    done = {p.stem for p in (out / "stages").glob("*.json") if not p.stem.endswith(".started")}
+    assert done == {"fit", "candidates", "render", "scr", "select"}
+    assert (out / "stages" / "finetune.started.json").is_file()
+    fit_ckpt = out / "fit" / "checkpoint.pt"
+    stamps = {p: p.stat().st_mtime_ns for p in (fit_ckpt, out / "scr" / "checkpoint.pt",
+                                                out / "render" / "summary.json", out / "select" / "selection.json")}
+
+    monkeypatch.setitem(pl.STAGE_FUNCS, "finetune", real_finetune)
+    lines.clear()
+    report = run_pipeline(_cfg(scene, out), progress=lines.append)
+    assert _status(report) == {"fit": "skipped", "candidates": "skipped", "render": "skipped", "scr": "skipped",
+                               "select": "skipped", "finetune": "ran", "localize": "ran"}
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # finished stages untouched
+    assert any("finetune: resuming" in s for s in lines) and any("fit: complete, skipped" in s for s in lines)
+
+    # the report: both nets localized the test queries; figures; per-stage times
+    assert [r["model"] for r in report["results"]] == ["E-SCRNet", "E-SCRNet finetuned"]
+    assert all(r["summary"]["n_queries"] == 3 for r in report["results"])
+    assert report["selection"]["counts"]["selected"] <= 3
+    assert all(s["seconds"] > 0 for s in report["stages"])
+    md = (out / "report.md").read_text()
+    assert "| E-SCRNet finetuned |" in md and "Wall time per stage" in md
+    for f in ("cdf.png", "trajectory.png", "selected_views.png"):
+        assert (out / "figures" / f).is_file(), f
+    assert json.loads((out / "report.json").read_text())["results"][1]["model"] == "E-SCRNet finetuned"
+    ft = json.loads((out / "finetune" / "config.json").read_text())
+    assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
+
+    # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
+    report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)
+    assert [s for s, st in _status(report).items() if st == "ran"] == ["localize"]
+    report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), redo=("select",), progress=lines.append)
+    assert [s for s, st in _status(report).items() if st == "ran"] == ["select", "finetune", "localize"]
+    assert fit_ckpt.stat().st_mtime_ns == stamps[fit_ckpt]
+
+
+def test_config_errors(scene, tmp_path):
+    with pytest.raises(ValueError, match="unknown option"):
+        PipelineConfig.from_dict({"scene": "x", "itres": 3})
+    with pytest.raises(ValueError, match=r"\[fit\].*unknown"):
+        _cfg(scene, tmp_path).merged({"fit": {"itres": 3}}).validate()
+    with pytest.raises(ValueError, match="set by the pipeline"):
+        _cfg(scene, tmp_path).merged({"scr": {"extra": ["a"]}}).validate()
+    with pytest.raises(ValueError, match="k"):
+        _cfg(scene, tmp_path, k=0).validate()
+    with pytest.raises(ValueError, match="redo"):
+        run_pipeline(_cfg(scene, tmp_path), redo=("nope",))
+    with pytest.raises(ValueError, match="demo"):
+        pl.run_demo(str(tmp_path / "d"), config={"scene": "x"})
+
+
+def test_cli_reads_toml_config(scene, tmp_path, monkeypatch, capsys):
+    seen = {}
+
+    def fake_run(cfg, redo=(), **kw):
+        seen["cfg"], seen["redo"] = cfg, redo
+        return {"results": []}
+
+    monkeypatch.setattr(pl, "run_pipeline", fake_run)
+    toml = tmp_path / "p.toml"
+    toml.write_text('k = 7\nevery = 2\n[fit]\niters = 11\n[fit.march]\nstep = 0.03\n[select]\npolicy = "low"\n')
+    assert main(["pipeline", str(scene), "--config", str(toml), "-k", "5", "--out", str(tmp_path / "r"),
+                 "--redo", "render"]) == 0
+    cfg = seen["cfg"]
+    assert (cfg.k, cfg.every, cfg.fit, cfg.select) == (5, 2, {"iters": 11, "march": {"step": 0.03}}, {"policy": "low"})
+    assert cfg.scene == str(scene) and seen["redo"] == ("render",)
+    assert main(["pipeline", str(scene), "--config", str(tmp_path / "missing.toml")]) == 2
+    assert "missing.toml" in capsys.readouterr().err
