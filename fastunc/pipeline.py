@@ -8,11 +8,14 @@ Stages (paper Sec. III and IV), each writing into the run folder ``RUN``::
     scr         E-SCRNet on the real frames                        RUN/scr/          (fastunc.scr_train)
     select      prune by render uncertainty, keep k by epistemic   RUN/select/       (fastunc.select)
     finetune    E-SCRNet from RUN/scr on real ∪ selected (κ)       RUN/finetune/     (fastunc.scr_train)
-    localize    RANSAC-PnP on the test split, both nets            RUN/localize/{real,finetuned}/
+    control     the same finetuning on the real frames only        RUN/control/      (``control = false``: off)
+    localize    RANSAC-PnP on the test split, every net            RUN/localize/{real,finetuned,control}/
 
 then ``RUN/report.md``, ``RUN/report.json`` and ``RUN/figures/`` (the selected views with their
-uncertainty maps, error CDFs of both nets, the finetuned net's trajectory), with each stage's wall
-time.  The report is rewritten on every invocation (it is cheap).
+uncertainty maps, error CDFs of the nets, the finetuned net's trajectory), with each stage's wall
+time.  The report is rewritten on every invocation (it is cheap).  The control run has as many
+extra steps as the finetuning, so the table separates what the selected views bring from what more
+training brings.
 
 Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exists; the marker is
 written atomically after all of the stage's outputs (which are themselves written atomically by the
@@ -22,10 +25,11 @@ top-level values it uses), (b) a stage it depends on ran in this invocation, or 
 it; then its outputs are removed and it runs again.  An interrupted stage (``stages/<stage>.started.json``
 without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
 from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
-render ← fit, candidates; select ← render, scr; finetune ← scr, select; localize ← scr, finetune.
+render ← fit, candidates; select ← render, scr; finetune ← scr, select; control ← scr;
+localize ← scr, finetune, control.
 
 Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): top-level ``scene``,
-``every``, ``k``, ``downscale`` and one table per stage, holding fields of that stage's config
+``every``, ``k``, ``downscale``, ``control`` and one table per stage, holding fields of that stage's config
 (``[fit]`` = :class:`fastunc.fit.FitConfig` with ``[fit.field]`` / ``[fit.march]``,
 ``[candidates]`` = :class:`~fastunc.candidates.CandidateConfig`, ``[render]`` =
 :class:`~fastunc.render_views.RenderConfig` (``[render.march]``), ``[scr]`` and ``[finetune]`` =
@@ -72,14 +76,17 @@ STAGES: dict[str, tuple[str, ...]] = {
     "scr": (),
     "select": ("render", "scr"),
     "finetune": ("scr", "select"),
-    "localize": ("scr", "finetune"),
+    "control": ("scr",),
+    "localize": ("scr", "finetune", "control"),
 }
 #: Outputs of each stage relative to RUN (removed before a stale stage runs again).
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "fit": ("fit",), "candidates": ("candidates.txt", "candidates.json"), "render": ("render",),
-    "scr": ("scr",), "select": ("select",), "finetune": ("finetune",), "localize": ("localize",),
+    "scr": ("scr",), "select": ("select",), "finetune": ("finetune",), "control": ("control",),
+    "localize": ("localize",),
 }
-SECTIONS = tuple(STAGES)
+#: The per-stage tables of a config (``control`` has none: it takes ``[scr]`` and ``[finetune]``).
+SECTIONS = ("fit", "candidates", "render", "scr", "select", "finetune", "localize")
 #: Fields a stage table may not set: the pipeline sets them (paths, the few-view setting, chaining).
 _FORBIDDEN = {
     "fit": ("scene", "out", "every", "downscale"),
@@ -93,8 +100,11 @@ _FORBIDDEN = {
 #: Top-level settings each stage depends on (with its own table; select also reads [finetune]).
 _USES = {"fit": ("scene", "every", "downscale"), "candidates": ("k",), "render": (),
          "scr": ("scene", "every", "downscale"), "select": ("k",), "finetune": ("scene", "every", "downscale"),
-         "localize": ("scene",)}
-_SECTIONS_USED = {"select": ("select", "finetune"), "finetune": ("scr", "finetune")}
+         "control": ("scene", "every", "downscale", "control"), "localize": ("scene", "control")}
+_SECTIONS_USED = {"select": ("select", "finetune"), "finetune": ("scr", "finetune"), "control": ("scr", "finetune")}
+#: Localized nets: name under RUN/localize -> (its run folder, row label in the report).
+NETS = {"real": ("scr", "E-SCRNet"), "control": ("control", "E-SCRNet finetuned, real only"),
+        "finetuned": ("finetune", "E-SCRNet finetuned")}
 
 
 @dataclass
@@ -106,6 +116,7 @@ class PipelineConfig:
     every: int = 4  # few-view setting: every K-th frame of the training split (U-NeRF and E-SCRNet)
     k: int = 100  # rendered views to select (paper: 100 for 7-Scenes)
     downscale: int = 1  # image downscale of U-NeRF and E-SCRNet (renders are at the fit's resolution)
+    control: bool = True  # also finetune on the real frames only, same settings (the extra steps' share)
     fit: dict = field(default_factory=dict)  # FitConfig fields
     candidates: dict = field(default_factory=dict)  # CandidateConfig fields (n defaults to 2 k)
     render: dict = field(default_factory=dict)  # RenderConfig fields
@@ -121,7 +132,7 @@ class PipelineConfig:
         bad = sorted(set(d) - names)
         if bad:
             raise ValueError(f"{where}: unknown option(s) {bad}; top-level options are scene, out, every, k, "
-                             f"downscale, and the tables {list(SECTIONS)}")
+                             f"downscale, control, and the tables {list(SECTIONS)}")
         for s in SECTIONS:
             if s in d and not isinstance(d[s], dict):
                 raise ValueError(f"{where}: {s!r} must be a table/object of {s} settings")
@@ -188,6 +199,8 @@ def stage_configs(cfg: PipelineConfig) -> dict:
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
                            extra=[str(sel_file)], init=str(run / "scr"))
+    control = (TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "control"), **common,
+                           init=str(run / "scr")) if cfg.control else None)
     d = _fields(SelectConfig, cfg.select, "[select]", _FORBIDDEN["select"])
     d = {"pixel_max_color_var": finetune.max_color_var, "pixel_max_depth_var": finetune.max_depth_var,
          "pixel_min_opacity": finetune.min_opacity, **d}
@@ -195,9 +208,9 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           out=str(sel_file), **d)
     d = _fields(LocalizeConfig, cfg.localize, "[localize]", _FORBIDDEN["localize"])
     loc = {name: LocalizeConfig(run=str(run / src), scene=cfg.scene, out=str(run / "localize" / name), **d)
-           for name, src in (("real", "scr"), ("finetuned", "finetune"))}
+           for name, (src, _) in NETS.items() if cfg.control or name != "control"}
     return {"fit": fit, "candidates": cand, "render": render, "scr": scr, "select": select, "finetune": finetune,
-            "localize": loc}
+            "control": control, "localize": loc}
 
 
 def _settings(cfg: PipelineConfig, stage: str) -> dict:
@@ -258,6 +271,10 @@ def _stage_finetune(tc, run: Path) -> dict:
     return _train(tc)
 
 
+def _stage_control(tc, run: Path) -> dict:
+    return _train(tc) if tc is not None else {"disabled": True}
+
+
 def _stage_localize(lcs: dict, run: Path) -> dict:
     from .localize import run_localize
     from .scr_train import load_checkpoint, load_frames
@@ -271,7 +288,7 @@ def _stage_localize(lcs: dict, run: Path) -> dict:
 #: Stage name -> function, looked up when the stage runs (tests replace entries).
 STAGE_FUNCS: dict[str, Callable] = {
     "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_scr,
-    "select": _stage_select, "finetune": _stage_finetune, "localize": _stage_localize,
+    "select": _stage_select, "finetune": _stage_finetune, "control": _stage_control, "localize": _stage_localize,
 }
 
 
@@ -392,26 +409,23 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     run = Path(cfg.out)
     markers = {s: _read_marker(_marker(run, s)) or {} for s in ("scene", *STAGES)}
     sel = read_json(run / "select" / "selection.json")
-    loc = {name: read_json(run / "localize" / name / "report.json") for name in ("real", "finetuned")}
+    names = [n for n in NETS if cfg.control or n != "control"]
+    loc = {name: read_json(run / "localize" / name / "report.json") for name in names}
     scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
-    n_real = scr_m["n_real"]
-    n_sel = len(sel["selected_frames"])
-    results = [
-        {"model": "E-SCRNet", "data": f"{n_real} real frames ({scr_m['steps']} steps)", "summary": loc["real"]["summary"]},
-        {"model": "E-SCRNet finetuned", "data": f"real ∪ {n_sel} selected rendered views (+{ft_m['steps']} steps)",
-         "summary": loc["finetuned"]["summary"]},
-    ]
+    data = {"real": f"{scr_m['n_real']} real frames ({scr_m['steps']} steps)",
+            "control": f"the same real frames (+{ft_m['steps']} steps)",
+            "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
+    results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"]} for n in names]
     figs = run / "figures"
-    curves = {f"{r['model']}": (np.array([f["t_err_m"] for f in loc[n]["frames"]], float),
-                                np.array([f["r_err_deg"] for f in loc[n]["frames"]], float))
-              for r, n in zip(results, ("real", "finetuned"))}
+    curves = {r["model"]: (np.array([f["t_err_m"] for f in loc[r["net"]]["frames"]], float),
+                           np.array([f["r_err_deg"] for f in loc[r["net"]]["frames"]], float)) for r in results}
     plot_cdf(figs / "cdf.png", curves)
     for src, dst in ((run / "localize" / "finetuned" / "trajectory.png", "trajectory.png"),
                      (run / "select" / "selection.png", "selected_views.png")):
         if src.is_file():
             atomic_write_bytes(figs / dst, src.read_bytes())
-    stages = [{"stage": s, "status": "ran" if s in ran else "skipped",
-               "seconds": float(markers[s].get("seconds", math.nan))} for s in ("scene", *STAGES) if markers[s]]
+    stages = [{"stage": s, "status": "off" if (markers[s].get("summary") or {}).get("disabled") else
+               "ran" if s in ran else "skipped", "seconds": float(markers[s].get("seconds", math.nan))} for s in ("scene", *STAGES) if markers[s]]
     report = {
         "scene": cfg.scene, "run": str(run), "config": asdict(cfg), "results": results,
         "fit": markers["fit"].get("summary", {}), "candidates": markers["candidates"].get("summary", {}),

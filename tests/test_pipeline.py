@@ -69,12 +69,13 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     lines.clear()
     report = run_pipeline(_cfg(scene, out), progress=lines.append)
     assert _status(report) == {"fit": "skipped", "candidates": "skipped", "render": "skipped", "scr": "skipped",
-                               "select": "skipped", "finetune": "ran", "localize": "ran"}
+                               "select": "skipped", "finetune": "ran", "control": "ran", "localize": "ran"}
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # finished stages untouched
     assert any("finetune: resuming" in s for s in lines) and any("fit: complete, skipped" in s for s in lines)
 
-    # the report: both nets localized the test queries; figures; per-stage times
-    assert [r["model"] for r in report["results"]] == ["E-SCRNet", "E-SCRNet finetuned"]
+    # the report: every net localized the test queries; figures; per-stage times
+    assert [r["model"] for r in report["results"]] == ["E-SCRNet", "E-SCRNet finetuned, real only",
+                                                       "E-SCRNet finetuned"]
     assert all(r["summary"]["n_queries"] == 3 for r in report["results"])
     assert report["selection"]["counts"]["selected"] <= 3
     assert all(s["seconds"] > 0 for s in report["stages"])
@@ -82,9 +83,11 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert "| E-SCRNet finetuned |" in md and "Wall time per stage" in md
     for f in ("cdf.png", "trajectory.png", "selected_views.png"):
         assert (out / "figures" / f).is_file(), f
-    assert json.loads((out / "report.json").read_text())["results"][1]["model"] == "E-SCRNet finetuned"
+    assert json.loads((out / "report.json").read_text())["results"][2]["model"] == "E-SCRNet finetuned"
     ft = json.loads((out / "finetune" / "config.json").read_text())
     assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
+    ctl = json.loads((out / "control" / "config.json").read_text())
+    assert ctl["extra"] == [] and ctl["init"] == str(out / "scr") and ctl["steps"] == ft["steps"] == 20
 
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)
@@ -92,6 +95,10 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), redo=("select",), progress=lines.append)
     assert [s for s, st in _status(report).items() if st == "ran"] == ["select", "finetune", "localize"]
     assert fit_ckpt.stat().st_mtime_ns == stamps[fit_ckpt]
+    # switching the control run off: it and localize re-run, the report has two rows
+    report = run_pipeline(_cfg(scene, out, control=False, localize={"iterations": 100}), progress=lines.append)
+    assert _status(report)["control"] == "off" and _status(report)["localize"] == "ran"
+    assert [r["net"] for r in report["results"]] == ["real", "finetuned"]
 
 
 def test_config_errors(scene, tmp_path):
