@@ -46,7 +46,6 @@ absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cor
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
@@ -256,7 +255,7 @@ def _train(tc) -> dict:
             "n_real": int(ck["n_real"]), "resumed": tc.resume}
 
 
-def _stage_scr(tc, run: Path) -> dict:
+def _stage_train(tc, run: Path) -> dict:  # scr and finetune
     return _train(tc)
 
 
@@ -265,10 +264,6 @@ def _stage_select(sc, run: Path) -> dict:
 
     res = run_select(sc)
     return {"counts": res["counts"], "score_range": res["score_range"], "selected_frames": res["selected_frames"]}
-
-
-def _stage_finetune(tc, run: Path) -> dict:
-    return _train(tc)
 
 
 def _stage_control(tc, run: Path) -> dict:
@@ -287,8 +282,8 @@ def _stage_localize(lcs: dict, run: Path) -> dict:
 
 #: Stage name -> function, looked up when the stage runs (tests replace entries).
 STAGE_FUNCS: dict[str, Callable] = {
-    "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_scr,
-    "select": _stage_select, "finetune": _stage_finetune, "control": _stage_control, "localize": _stage_localize,
+    "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_train,
+    "select": _stage_select, "finetune": _stage_train, "control": _stage_control, "localize": _stage_localize,
 }
 
 
@@ -338,6 +333,9 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     if bad:
         raise ValueError(f"redo: unknown stage(s) {bad}; stages are {list(STAGES)}")
     run = Path(cfg.out)
+    if run.is_dir() and any(run.iterdir()) and not ((run / "pipeline.json").is_file() or (run / "stages").is_dir()):
+        # stale stage outputs are removed: never do that in a folder the pipeline did not make
+        raise ValueError(f"{run}: exists, is not empty and is not a pipeline run folder; choose another --out")
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run / "pipeline.json", asdict(cfg))
     configs = stage_configs(cfg)

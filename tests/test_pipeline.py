@@ -114,6 +114,10 @@ def test_config_errors(scene, tmp_path):
         run_pipeline(_cfg(scene, tmp_path), redo=("nope",))
     with pytest.raises(ValueError, match="demo"):
         pl.run_demo(str(tmp_path / "d"), config={"scene": "x"})
+    (tmp_path / "mine" / "fit").mkdir(parents=True)  # somebody's folder: never cleaned by the pipeline
+    with pytest.raises(ValueError, match="not a pipeline run folder"):
+        run_pipeline(_cfg(scene, tmp_path / "mine"))
+    assert (tmp_path / "mine" / "fit").is_dir()
 
 
 def test_cli_reads_toml_config(scene, tmp_path, monkeypatch, capsys):
