@@ -137,3 +137,26 @@ def test_cli_reads_toml_config(scene, tmp_path, monkeypatch, capsys):
     assert cfg.scene == str(scene) and seen["redo"] == ("render",)
     assert main(["pipeline", str(scene), "--config", str(tmp_path / "missing.toml")]) == 2
     assert "missing.toml" in capsys.readouterr().err
+
+
+def test_demo_generates_its_scene_once_and_uses_demo_settings(tmp_path, monkeypatch, capsys):
+    import fastunc.demo_scene as ds
+
+    made, seen, real = [], [], ds.make_demo_scene
+
+    def tiny_scene(out):
+        made.append(out)
+        return real(out, width=16, height=16, n_train=2, n_test=1, supersample=1)
+
+    monkeypatch.setattr(ds, "make_demo_scene", tiny_scene)
+    monkeypatch.setattr(pl, "run_pipeline", lambda cfg, **kw: seen.append((cfg, kw)) or
+                        {"results": [], "total_stage_seconds": 1.0})
+    out = tmp_path / "demo"
+    for _ in range(2):
+        assert main(["demo", "--out", str(out), "-k", "5"]) == 0
+    assert made == [out / "scene"]  # generated once, then reused
+    cfg, kw = seen[-1]
+    assert cfg.scene == str(out / "scene") and cfg.out == str(out) and cfg.k == 5
+    assert cfg.fit == pl.DEMO_SETTINGS["fit"] and cfg.scr == pl.DEMO_SETTINGS["scr"]
+    assert seen[0][1]["ran_before"] == ("scene",) and kw["ran_before"] == ()
+    assert "| model |" in capsys.readouterr().out
