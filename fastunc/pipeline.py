@@ -464,6 +464,10 @@ def _report_md(r: dict) -> str:
         "",
         result_table(r),
         "",
+        *(["The control row was finetuned from the same E-SCRNet with the same settings and steps on the real "
+           "frames alone: the gap between it and the last row is what the selected views bring; the gap "
+           "between the first two rows is what the extra steps bring.", ""]
+          if any(x["net"] == "control" for x in r["results"]) else []),
         "![error CDFs](figures/cdf.png)",
         "",
         "![trajectory of the finetuned net](figures/trajectory.png)",
