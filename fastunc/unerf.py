@@ -31,7 +31,8 @@ from .kernels import (HashGridConfig, OccupancyGrid, composite, hash_encode, mar
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FieldConfig", "MarchConfig", "UNeRF", "RayBundleOutput", "render_rays", "sh_encode"]
+__all__ = ["FieldConfig", "MarchConfig", "UNeRF", "RayBundleOutput", "render_rays", "render_image", "camera_rays",
+           "unobserved_variance", "sh_encode"]
 
 
 @dataclass
@@ -271,10 +272,42 @@ def camera_rays(K: torch.Tensor, c2w: torch.Tensor, u: torch.Tensor, v: torch.Te
     return c2w[:, :3, 3].contiguous(), dirs.contiguous(), d_cam[:, 2].contiguous()
 
 
+# Expected squared value of what a ray's unexplained mass (1 - O) hides: a colour uniform in
+# [0, 1] per channel (E[c^2] = 1/3) and a depth uniform along the scene box's diagonal D
+# (E[t^2] = D^2 / 3). See unobserved_variance.
+UNOBSERVED_COLOR_SQ = 1.0 / 3.0
+
+
+def unobserved_variance(opacity: torch.Tensor, diag: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Variance that the composited variances miss on rays the field does not explain.
+
+    The compositor renders the missing mass ``1 - O`` of a ray as black at depth 0: a ray that
+    leaves the occupied space (a hole, a region no training view saw) gets a large error but
+    ``V_c = sum w^2 s`` and ``V_z = sum w (t - z)^2`` near 0, i.e. confident nonsense. Treating that
+    mass as one more sample of unknown content gives the squared error it hides::
+
+        V_c += (1 - O)^2 / 3           (colour uniform in [0, 1])
+        V_z += (1 - O)^2 * D^2 / 3     (depth uniform in [0, D], D = scene-box diagonal)
+
+    Args:
+        opacity: [R] accumulated opacity O.
+        diag: D, the scene box diagonal (metres).
+
+    Returns:
+        extra colour variance [R], extra depth variance [R] (m^2, along the unit ray).
+    """
+    miss = (1.0 - opacity).clamp(min=0.0) ** 2
+    return miss * UNOBSERVED_COLOR_SQ, miss * (diag * diag / 3.0)
+
+
 @torch.no_grad()
 def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, H: int, W: int, *,
-                 chunk: int = 1 << 15, backend: str = "taichi") -> dict:
+                 chunk: int = 1 << 15, backend: str = "taichi", unobserved: bool = True) -> dict:
     """Render a full view.
+
+    With ``unobserved`` (the default) the variances include :func:`unobserved_variance`, so
+    pixels the field leaves empty are flagged as uncertain (what eval, previews and the
+    rendered-view pruning want); ``False`` gives the bare composited variances.
 
     Args:
         K: [3, 3] intrinsics; c2w: [4, 4] camera-to-world (numpy or torch).
@@ -289,13 +322,18 @@ def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, 
     v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     u, v = u.reshape(-1), v.reshape(-1)
     outs = {k: [] for k in ("rgb", "color_var", "depth", "depth_var", "opacity")}
+    diag = float((grid.aabb[3:] - grid.aabb[:3]).norm())
     for s in range(0, u.shape[0], chunk):
         o, d, dz = camera_rays(K, c2w, u[s : s + chunk], v[s : s + chunk])
         r = render_rays(model, grid, o, d, march, backend=backend)
+        vc, vz = r.color_var, r.depth_var
+        if unobserved:
+            ec, ez = unobserved_variance(r.opacity, diag)
+            vc, vz = vc + ec, vz + ez
         outs["rgb"].append(r.color)
-        outs["color_var"].append(r.color_var)
+        outs["color_var"].append(vc)
         outs["depth"].append(r.depth * dz)
-        outs["depth_var"].append(r.depth_var * dz * dz)
+        outs["depth_var"].append(vz * dz * dz)
         outs["opacity"].append(r.opacity)
     shapes = {"rgb": (H, W, 3)}
     return {k: torch.cat(vs).reshape(shapes.get(k, (H, W))).float().numpy() for k, vs in outs.items()}

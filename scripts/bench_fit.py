@@ -32,8 +32,9 @@ def _row(name, overrides, args, q):
 
     cfg = FitConfig(scene=args.scene or "", out=str(Path(args.out) / name), iters=args.iters, every=args.every,
                     downscale=args.downscale)
-    for k, v in overrides.items():
-        setattr(cfg, k, v)
+    for k, v in overrides.items():  # "field.hidden" / "march.step" reach the nested configs
+        obj, _, attr = k.rpartition(".")
+        setattr(getattr(cfg, obj) if obj else cfg, attr, v)
     t0 = time.perf_counter()
     summary = fit(cfg, progress=sys.stderr.isatty())
     wall = time.perf_counter() - t0
@@ -60,6 +61,23 @@ def run_row(name, overrides, args):
     return res
 
 
+def _parse_row(spec: str) -> tuple[str, dict]:
+    """``NAME:key=val,key=val`` -> (NAME, {key: val}); values parsed as JSON where they parse."""
+    name, _, body = spec.partition(":")
+    if not name or not body:
+        raise SystemExit(f"--row {spec!r}: expected NAME:KEY=VAL[,KEY=VAL]")
+    overrides = {}
+    for item in body.split(","):
+        key, eq, val = item.partition("=")
+        if not eq:
+            raise SystemExit(f"--row {spec!r}: {item!r} is not KEY=VAL")
+        try:
+            overrides[key.strip()] = json.loads(val)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = val
+    return name, overrides
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=None, help="scene folder (default: demo scene)")
@@ -69,11 +87,17 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-frames", type=int, default=50)
     ap.add_argument("--ablations", action="store_true", help="also zeta=0 and lambda_depth=0 fits")
     ap.add_argument("--torch-iters", type=int, default=0, help="steps of the torch-backend fit (0: skip)")
+    ap.add_argument("--row", action="append", default=[], metavar="NAME:KEY=VAL[,KEY=VAL]",
+                    help="extra row with FitConfig overrides, e.g. zeta1:zeta=1.0 (repeatable)")
+    ap.add_argument("--no-default", action="store_true", help="skip the default row (only --row rows)")
     ap.add_argument("--out", default="out/bench_fit", help="run folders")
     ap.add_argument("--json", help="write results as JSON")
     args = ap.parse_args(argv)
     kind = "redkitchen" if args.scene and "redkitchen" in str(args.scene) else "demo"
-    rows = [run_row("default", {}, args)]
+    rows = [] if args.no_default else [run_row("default", {}, args)]
+    for spec in args.row:
+        name, overrides = _parse_row(spec)
+        rows.append(run_row(name, overrides, args))
     if args.ablations:
         rows.append(run_row("zeta0", {"zeta": 0.0, "zeta_depth": 0.0}, args))
         rows.append(run_row("lambda0", {"lambda_depth": 0.0}, args))
@@ -81,7 +105,8 @@ def main(argv=None) -> int:
         a = argparse.Namespace(**{**vars(args), "iters": args.torch_iters})
         rows.append(run_row("torch_backend", {"backend": "torch", "iters": args.torch_iters,
                                               "preview_every": 0}, a))
-        rows[-1]["speedup_taichi_vs_torch_per_step"] = rows[-1]["seconds_per_step"] / rows[0]["seconds_per_step"]
+        if rows[0]["name"] == "default":
+            rows[-1]["speedup_taichi_vs_torch_per_step"] = rows[-1]["seconds_per_step"] / rows[0]["seconds_per_step"]
     out = {"scene": args.scene or "demo", "kind": kind, "targets": TARGETS[kind], "rows": rows}
     hdr = "| row | iters | train s | s/step | PSNR | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
     print(hdr)

@@ -3,7 +3,8 @@
 import torch
 
 from fastunc.kernels import OccupancyGrid
-from fastunc.unerf import FieldConfig, MarchConfig, UNeRF, render_rays, sh_encode
+from fastunc.unerf import (FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, render_rays, sh_encode,
+                          unobserved_variance)
 
 
 def test_sh_basis_is_orthonormal_on_the_sphere():
@@ -50,3 +51,28 @@ def test_inference_fast_path_equals_the_differentiable_path():
                  (fast.depth_var, slow.depth_var)]:
         assert torch.allclose(a, b.detach(), atol=1e-6)
     assert fast.n_samples == slow.n_samples
+
+
+def test_unobserved_mass_is_flagged_as_uncertain():
+    """A view half of whose pixels leave the occupied space: those get V_c = (1-O)^2/3 and
+    V_z = (1-O)^2 D^2/3 (z-depth: times dz^2); with unobserved=False the bare composited values."""
+    model, grid, _, _, march = small_setup()
+    grid.occupied.view(16, 16, 16)[:, :8] = 0  # empty half-space y < 0 (flat index x + y r + z r^2: view is [z, y, x])
+    K = torch.tensor([[20.0, 0, 16], [0, 20.0, 12], [0, 0, 1]])
+    c2w = torch.eye(4)
+    c2w[2, 3] = -0.9  # at z = -0.9 looking along +z
+    bare = render_image(model, grid, march, K, c2w, 24, 32, unobserved=False)
+    full = render_image(model, grid, march, K, c2w, 24, 32)
+    O = torch.from_numpy(bare["opacity"])
+    assert (O < 0.5).any() and (O > 0.99).any()  # both kinds of pixel are in the view
+    ec, ez = unobserved_variance(O, 2.0 * 3.0**0.5)  # box [-1, 1]^3: diagonal 2 sqrt(3)
+    assert torch.allclose(torch.from_numpy(full["color_var"] - bare["color_var"]), ec, atol=1e-6)
+    v, u = torch.meshgrid(torch.arange(24), torch.arange(32), indexing="ij")
+    _, _, dz = camera_rays(K, c2w, u.reshape(-1), v.reshape(-1))
+    extra_z = torch.from_numpy(full["depth_var"] - bare["depth_var"])
+    assert torch.allclose(extra_z, (ez.reshape(-1) * dz * dz).reshape(24, 32), rtol=1e-5, atol=1e-6)
+    # an empty pixel: colour variance exactly 1/3, depth variance D^2/3 * dz^2 (D = 2*sqrt(3) here)
+    empty = O < 1e-6
+    assert empty.any()
+    assert torch.allclose(torch.from_numpy(full["color_var"])[empty], torch.tensor(1.0 / 3.0))
+    assert (full["color_var"] >= bare["color_var"]).all() and (full["depth_var"] >= bare["depth_var"]).all()
