@@ -411,7 +411,7 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     loc = {name: read_json(run / "localize" / name / "report.json") for name in names}
     scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
     data = {"real": f"{scr_m['n_real']} real frames ({scr_m['steps']} steps)",
-            "control": f"the same real frames (+{ft_m['steps']} steps)",
+            "control": f"the same real frames (+{(markers['control'].get('summary') or {}).get('steps')} steps)",
             "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
     results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"]} for n in names]
     figs = run / "figures"
@@ -447,7 +447,7 @@ def _report_md(r: dict) -> str:
     lo, hi = sel["score_range"]["selected"]
     slo, shi = sel["score_range"]["scored"]
     lines = [
-        f"# fastunc pipeline: {Path(r['scene']).name}",
+        f"# fastunc pipeline report: `{r['scene']}`",
         "",
         f"- scene `{r['scene']}`, run folder `{r['run']}`",
         f"- few-view: every K-th training frame, K = {c['every']}; image downscale {c['downscale']}",
