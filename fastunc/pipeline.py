@@ -422,6 +422,8 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
                      (run / "select" / "selection.png", "selected_views.png")):
         if src.is_file():
             atomic_write_bytes(figs / dst, src.read_bytes())
+        else:  # e.g. no view was selected: no stale figure of an earlier run
+            (figs / dst).unlink(missing_ok=True)
     stages = [{"stage": s, "status": "off" if (markers[s].get("summary") or {}).get("disabled") else
                "ran" if s in ran else "skipped", "seconds": float(markers[s].get("seconds", math.nan))} for s in ("scene", *STAGES) if markers[s]]
     report = {
@@ -431,6 +433,7 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
                    ("n_views", "image_hw", "rays_per_s", "mean_color_var_mean", "mean_depth_var_mean")},
         "selection": {"policy": sel["policy"], "k": sel["k"], "counts": sel["counts"],
                       "score_range": sel["score_range"], "selected_frames": sel["selected_frames"]},
+        "figures": sorted(p.name for p in figs.glob("*.png")),
         "stages": stages,
         "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
         "this_invocation_seconds": seconds,
@@ -470,14 +473,13 @@ def _report_md(r: dict) -> str:
           if any(x["net"] == "control" for x in r["results"]) else []),
         "![error CDFs](figures/cdf.png)",
         "",
-        "![trajectory of the finetuned net](figures/trajectory.png)",
-        "",
+        *(["![trajectory of the finetuned net](figures/trajectory.png)", ""] if "trajectory.png" in r["figures"] else []),
         "## Selected views",
         "",
-        "RGB, colour σ, depth σ (0..0.3), κ weight (black = ignored pixel), E-SCRNet epistemic uncertainty "
-        "(log scale); full list in `select/selection.csv`.",
-        "",
-        "![selected views](figures/selected_views.png)",
+        *(["RGB, colour σ, depth σ (0..0.3), κ weight (black = ignored pixel), E-SCRNet epistemic uncertainty "
+           "(log scale); full list in `select/selection.csv`.", "", "![selected views](figures/selected_views.png)"]
+          if "selected_views.png" in r["figures"] else
+          ["No view was selected (all pruned: see `select/selection.csv` for each view's reason)."]),
         "",
         "## Wall time per stage",
         "",

@@ -17,12 +17,19 @@ Two steps, on the output of ``fastunc render`` (a frames-layout folder with ``su
                          7-Scenes / 12-Scenes, so the real frames never saw the scene from closer and
                          U-NeRF has no supervision of detail at that scale; it also sits above the
                          0.3 m the candidate stage's probe rays already enforce.
-   ``depth_var``         mean depth variance over ``max_depth_var`` = **0.05 m²** (σ_z ≈ 22 cm), the
-                         per-pixel ignore threshold of SCR training (``TrainConfig.max_depth_var``): when
-                         the *average* opaque pixel is as uncertain as a pixel that training would
-                         drop, the view's geometry is wrong as a whole, not in a few places.
-   ``color_var``         mean colour variance over ``max_color_var`` = **0.02** (σ_c ≈ 0.14 of the
-                         [0, 1] range), for the same reason (``TrainConfig.max_color_var``).
+   ``depth_var``         mean depth variance over ``max_depth_var`` = **0.1 m²** (σ_z ≈ 32 cm), twice
+                         the per-pixel ignore threshold of SCR training (``TrainConfig.max_depth_var``,
+                         0.05 m²).  The mean has a heavy tail: depth edges and partly observed pixels
+                         (``render_image`` adds ``(1 − O)² D² / 3`` for a ray's unexplained mass)
+                         carry variances of metres², and training masks those pixels anyway.  So the
+                         view-level test is for views whose geometry is broadly wrong, not for views
+                         with the usual share of bad pixels: on the demo scene (fit defaults, 48
+                         candidates) the views' means span 0.02–0.11 m² with median 0.046, so the
+                         pixel threshold itself would prune 18 of 48 typical views; twice it prunes
+                         the worst two.
+   ``color_var``         mean colour variance over ``max_color_var`` = **0.04** (σ_c ≈ 0.2 of the
+                         [0, 1] range), twice ``TrainConfig.max_color_var``, by the same rule (demo
+                         views: 0.001–0.003, far from it; real images render noisier).
    ``few_reliable_pixels``  (checked while scoring) fewer than ``min_reliable_fraction`` = **10 %** of
                          the net's output cells are reliable (below): the score would average a
                          handful of cells, and training would see almost nothing of the view.
@@ -97,8 +104,8 @@ class SelectConfig:
     policy: str = "high"  # high | low | random
     seed: int = 0  # seeds the random policy
     z_min: float = 0.5  # m: prune views whose median rendered z-depth is under this
-    max_depth_var: float = _TRAIN.max_depth_var  # m²: prune views whose mean depth variance is over this
-    max_color_var: float = _TRAIN.max_color_var  # prune views whose mean colour variance is over this
+    max_depth_var: float = 2 * _TRAIN.max_depth_var  # m²: prune views whose mean depth variance is over this
+    max_color_var: float = 2 * _TRAIN.max_color_var  # prune views whose mean colour variance is over this
     prune_out_of_bounds: bool = True  # prune views whose camera centre is outside the fit's AABB
     min_reliable_fraction: float = 0.1  # prune views with fewer reliable output cells than this share
     pixel_max_color_var: float = _TRAIN.max_color_var  # a pixel is reliable with σ²_c at most this ...

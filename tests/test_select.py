@@ -21,6 +21,7 @@ from fastunc.scr_train import TrainConfig, extra_source, load_render_views
 from fastunc.select import SelectConfig, choose_views, prune_reasons, reliable_cells, run_select, view_score
 
 H, W = 24, 32  # 3 x 4 output cells
+DEFAULT = SelectConfig(render_dir="", scr_run="")
 K = np.array([[30.0, 0, 16.0], [0, 30.0, 12.0], [0, 0, 1]])
 
 
@@ -43,11 +44,11 @@ def _views():
     # variance threshold (0.05 > 0.02). Counting those pixels would score it 0.77 > ok_top's 0.75.
     m = _view(0.7)
     m["rgb"][:, :8, 0] = 255
-    m["color_var"][:, :8] = 0.05  # the view's mean stays 0.013 < 0.02: not pruned as a whole
+    m["color_var"][:, :8] = 0.05  # the view's mean stays 0.013 < 0.04: not pruned as a whole
     v["masked"] = m
     v["close"] = _view(0.95, depth=0.3)
-    v["noisy_depth"] = _view(0.95, depth_var=0.08)
-    v["noisy_color"] = _view(0.95, color_var=0.03)
+    v["noisy_depth"] = _view(0.95, depth_var=1.5 * DEFAULT.max_depth_var)
+    v["noisy_color"] = _view(0.95, color_var=1.5 * DEFAULT.max_color_var)
     v["outside"] = _view(0.95)
     v["outside"]["oob"] = True
     few = _view(0.95, opacity=0.2)
@@ -102,12 +103,13 @@ def _names(render_dir):
 
 
 def test_prune_reasons_each_criterion():
-    cfg = SelectConfig(render_dir="", scr_run="")
+    cfg = DEFAULT
     ok = {"depth_median": 2.0, "depth_var_mean": 0.01, "color_var_mean": 0.005, "out_of_bounds": False}
     assert prune_reasons(ok, cfg) == []
     assert prune_reasons({**ok, "depth_median": 0.49}, cfg) == ["too_close"]
-    assert prune_reasons({**ok, "depth_var_mean": 0.051}, cfg) == ["depth_var"]
-    assert prune_reasons({**ok, "color_var_mean": 0.021}, cfg) == ["color_var"]
+    assert prune_reasons({**ok, "depth_var_mean": 0.101}, cfg) == ["depth_var"]
+    assert prune_reasons({**ok, "color_var_mean": 0.041}, cfg) == ["color_var"]
+    assert prune_reasons({**ok, "depth_var_mean": 0.1, "color_var_mean": 0.04}, cfg) == []  # at the threshold: kept
     assert prune_reasons({**ok, "out_of_bounds": True}, cfg) == ["out_of_bounds"]
     assert prune_reasons({**ok, "depth_median": float("nan")}, cfg) == ["no_opaque_pixels"]
     # every failing test is listed, in PRUNE_REASONS order
