@@ -37,8 +37,8 @@ Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): t
 :class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localize.LocalizeConfig`).
 Paths and the fields the pipeline sets itself (scene, out, every, downscale, extra, init, ...) are
 refused in the tables.  Command-line flags override the file.  Unless set, the candidate count is
-``2 k`` and the selection's pixel thresholds are the finetune stage's (so "reliable" means the same
-in both).
+``2 k``, finetuning (and the control) takes half the ``[scr]`` steps, and the selection's pixel
+thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
 absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cores.
@@ -194,7 +194,8 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = _fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])
+    ft_d = {"steps": max(1, scr.steps // 2),
+            **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
                            extra=[str(sel_file)], init=str(run / "scr"))
@@ -502,7 +503,7 @@ DEMO_SETTINGS: dict = {
     "candidates": {"n": 48},
     "render": {},
     "scr": {"steps": 1500, "ckpt_every": 500},
-    "finetune": {"steps": 750, "lr": 5e-4},
+    "finetune": {"lr": 5e-4},  # half the scr steps (the default)
     "select": {},
     "localize": {},
 }

@@ -23,7 +23,7 @@ TINY = {
     # one torch thread: a net this small gains nothing from two, and on a busy machine two threads
     # wait on each other (measured: 4 ms vs 0.5 s per step under load)
     "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "log_every": 10, "threads": 1},
-    "finetune": {"steps": 20},
+    "finetune": {},  # half the scr steps: 20
     # a 60-step fit renders views far noisier than a real one: view-level pruning off, pixel masks kept
     "select": {"threads": 1, "max_depth_var": 10.0, "max_color_var": 10.0},
     "localize": {"iterations": 200, "threads": 1},
