@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json
+from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import FusedAdam, OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .scene import Frame, load_scene, scene_bounds
@@ -250,10 +250,7 @@ def load_run(run_dir, *, map_grid: bool = True) -> tuple[UNeRF, OccupancyGrid, F
     ck_path = run / CHECKPOINT
     if not ck_path.is_file():
         raise FileNotFoundError(f"{run}: not a fit run (no {CHECKPOINT}); run `fastunc fit` first")
-    try:
-        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise ValueError(f"{ck_path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+    ck = read_torch(ck_path)
     for key in ("config", "model", "grid", "iteration"):
         if key not in ck:
             raise ValueError(f"{ck_path}: not a fastunc fit checkpoint (missing {key!r})")

@@ -74,6 +74,20 @@ def atomic_torch_save(path, obj) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def read_torch(path):
+    """``torch.load`` of one of our own checkpoints onto the CPU; a corrupt or foreign file gives a
+    ``ValueError`` naming it (torch raises many exception types for those)."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
+        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+
+
 def atomic_save_npz(path, **arrays) -> Path:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
-from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json
+from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .scene import downscale_frame, load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
@@ -359,10 +359,7 @@ def load_checkpoint(run: str | Path) -> tuple[SCRNet, dict]:
     path = _ckpt_path(run)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
-        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    ckpt = read_torch(path)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
         raise ValueError(f"{path}: not a fastunc SCR checkpoint (format tag missing)")
     if ckpt.get("version") != CKPT_VERSION:

@@ -271,8 +271,8 @@ class _Composite(torch.autograd.Function):
         depth = torch.zeros(n_rays, **kw)
         depth_var = torch.zeros(n_rays, **kw)
         opacity = torch.zeros(n_rays, **kw)
-        trans = torch.zeros_like(sigmas)
-        weights = torch.zeros_like(sigmas)
+        trans = torch.empty_like(sigmas)  # only the used samples are written and read
+        weights = torch.empty_like(sigmas)
         n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
         s, c, v = sigmas.detach(), rgbs.detach(), svars.detach()
         if n_rays > 0:
@@ -290,14 +290,25 @@ class _Composite(torch.autograd.Function):
             for gi, ref in zip((g_color, g_color_var, g_depth, g_depth_var, g_opacity),
                                (depth.new_zeros(depth.shape[0], 3), depth, depth, depth, opacity))
         ]
-        # fresh gradient buffers every call: samples outside every ray stay zero
-        v_sigmas = torch.zeros_like(s)
-        v_rgbs = torch.zeros_like(c)
-        v_svars = torch.zeros_like(v)
+        # fresh gradient buffers every call (never a parameter's own .grad). The kernel writes every
+        # sample of every ray, so when the rays tile the packed arrays (what the marcher emits) the
+        # buffers need no zero fill; otherwise samples outside every ray must read zero.
+        alloc = torch.empty_like if _tiles(packed_info, s.shape[0]) else torch.zeros_like
+        v_sigmas = alloc(s)
+        v_rgbs = alloc(c)
+        v_svars = alloc(v)
         if packed_info.shape[0] > 0:
             bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, weights, n_used, *g,
                 v_sigmas, v_rgbs, v_svars)
         return v_sigmas, v_rgbs, v_svars, None, None, None, None
+
+
+def _tiles(packed_info: torch.Tensor, n_samples: int) -> bool:
+    """True when the rays' sample ranges cover ``[0, n_samples)`` back to back, in ray order."""
+    count = packed_info[:, 1].long()
+    if int(count.sum()) != n_samples:
+        return False
+    return bool((packed_info[:, 0].long() == torch.cumsum(count, 0) - count).all())
 
 
 @torch.no_grad()

@@ -155,3 +155,19 @@ def test_bad_input_names_the_argument():
         composite(sig, rgb, sv, t, dl, torch.tensor([[0, 3], [3, 9]], dtype=torch.int32))  # out of range
     with pytest.raises(ValueError, match="t must"):
         composite(sig, rgb, sv, [0.0] * 5, dl, info)
+
+
+def test_samples_outside_every_ray_get_zero_gradient():
+    """Rays that do not tile the packed arrays (a gap, and a ray listed out of order): the gap's
+    gradients are exactly zero, the rest equal the twin's."""
+    sig, rgb, sv, t, dl, _ = make_batch([5, 7, 9], torch.float64, seed=3)
+    info = torch.tensor([[12, 9], [0, 5]], dtype=torch.int32)  # samples 5..11 belong to no ray
+    grads = []
+    for fn in (composite, composite_torch):
+        leaves = [x.clone().requires_grad_() for x in (sig, rgb, sv)]
+        out = fn(*leaves, t, dl, info)
+        sum((o * (k + 1)).sum() for k, o in enumerate(out)).backward()
+        grads.append([x.grad for x in leaves])
+    for gk, gt in zip(*grads):
+        assert torch.equal(gk[5:12], torch.zeros_like(gk[5:12]))
+        assert rel_err(gk, gt) < RTOL_F64
