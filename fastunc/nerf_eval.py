@@ -109,7 +109,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     for kind in ("color", "depth"):
         if curves[kind]:
             c, o = np.mean(curves[kind], 0), np.mean(curves[f"{kind}_oracle"], 0)
-            plots.append((f"{kind}", plot_curves(
+            plots.append(("", plot_curves(
                 [("by predicted variance", fr, c, (220, 60, 30)), ("oracle (true error)", fr, o, (30, 120, 220)),
                  ("random", fr, np.ones_like(fr), (120, 120, 120))],
                 title=f"{kind} sparsification, AUSE {res[f'ause_{kind}']:.3f} (random {res[f'ause_{kind}_random']:.3f})",

@@ -43,7 +43,7 @@ def label(img: np.ndarray, text: str) -> np.ndarray:
 def hstack_panels(panels: list[tuple[str, np.ndarray]], cols: int | None = None) -> np.ndarray:
     """Labelled RGB panels of equal size in a grid (``cols`` per row, default all in one row)."""
     cols = cols or len(panels)
-    imgs = [label(p, t) for t, p in panels]
+    imgs = [label(p, t) if t else np.ascontiguousarray(p) for t, p in panels]  # "" = no label
     h, w = imgs[0].shape[:2]
     while len(imgs) % cols:
         imgs.append(np.zeros((h, w, 3), np.uint8))
@@ -56,7 +56,7 @@ def plot_curves(curves: list[tuple[str, np.ndarray, np.ndarray, tuple[int, int, 
     """A simple line plot: ``curves`` = [(name, x, y, rgb)]; returns [H, W, 3] uint8 RGB."""
     W, H = size
     img = np.full((H, W, 3), 255, np.uint8)
-    x0, y0, x1, y1 = 60, 30, W - 20, H - 45
+    x0, y0, x1, y1 = 60, 46, W - 20, H - 45  # title on the first text line, y label on the second
     xs = np.concatenate([c[1] for c in curves])
     ys = np.concatenate([c[2] for c in curves])
     xlim = xlim or (float(np.nanmin(xs)), float(np.nanmax(xs)))
@@ -80,8 +80,10 @@ def plot_curves(curves: list[tuple[str, np.ndarray, np.ndarray, tuple[int, int, 
     for i, (name, x, y, color) in enumerate(curves):
         pts = px(x, y)
         cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, color, 2, cv2.LINE_AA)
-        cv2.putText(img, name, (x1 - 200, y0 + 18 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
-    cv2.putText(img, title, (x0, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        # legend in the lower-left corner, where sparsification and CDF curves rarely go
+        cv2.putText(img, name, (x0 + 10, y1 - 10 - 18 * (len(curves) - 1 - i)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    color, 1, cv2.LINE_AA)
+    cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, xlabel, ((x0 + x1) // 2 - 40, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, ylabel, (4, y0 - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return img  # drawn in RGB order
