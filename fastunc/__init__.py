@@ -9,6 +9,14 @@ Conventions (fixed once for the whole package; loaders convert at the edges):
 * quaternions in pose files are in TUM order ``qx qy qz qw``.
 """
 
+import os as _os
+
+# torch's CPU allocator backs large tensors with 2 MiB transparent huge pages when this is set
+# (it reads it once, at its first allocation, so it only helps when fastunc is imported before
+# torch allocates). A training step allocates ~100 MB of fresh buffers; with 4 KiB pages their
+# page faults showed up as a third of the CPU time (docs/BENCHMARKS.md). Set it to 0 to opt out.
+_os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]
