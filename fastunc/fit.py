@@ -69,7 +69,7 @@ class FitConfig:
     warmup_iters: int = 50  # linear learning-rate warm-up
     adam_eps: float = 1e-15  # hash grids need a tiny epsilon (rare table rows)
     weight_decay_mlp: float = 1e-6
-    zeta: float = 0.5  # beta-NLL exponent of the colour term (0 = plain NLL, 1 = MSE-like)
+    zeta: float = 1.0  # beta-NLL exponent of the colour term (0 = plain NLL); 1 beat 0.5 on depth (docs/RESULTS.md)
     zeta_depth: float = 1.0  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
