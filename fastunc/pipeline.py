@@ -41,7 +41,9 @@ refused in the tables.  Command-line flags override the file.  Unless set, the c
 thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
-absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cores.
+absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cores (measured on the
+2-core dev machine, nearly idle: 7 min wall; fit 128 s, render 20 s, E-SCRNet 128 s, finetune and
+control 66 s each).
 """
 
 from __future__ import annotations

@@ -23,10 +23,11 @@ Two steps, on the output of ``fastunc render`` (a frames-layout folder with ``su
                          (``render_image`` adds ``(1 − O)² D² / 3`` for a ray's unexplained mass)
                          carry variances of metres², and training masks those pixels anyway.  So the
                          view-level test is for views whose geometry is broadly wrong, not for views
-                         with the usual share of bad pixels: on the demo scene (fit defaults, 48
-                         candidates) the views' means span 0.02–0.11 m² with median 0.046, so the
-                         pixel threshold itself would prune 18 of 48 typical views; twice it prunes
-                         the worst two.
+                         with the usual share of bad pixels.  Measured on the demo scene (48
+                         candidates): with the fit defaults (ζ = 1) the views' means span
+                         0.001–0.055 m² (median 0.011) and nothing is pruned; with the earlier ζ = 0.5
+                         they spanned 0.02–0.11 m² (median 0.046), where the pixel threshold itself
+                         would have pruned 18 of 48 typical views and twice it pruned the worst two.
    ``color_var``         mean colour variance over ``max_color_var`` = **0.04** (σ_c ≈ 0.2 of the
                          [0, 1] range), twice ``TrainConfig.max_color_var``, by the same rule (demo
                          views: 0.001–0.003, far from it; real images render noisier).
