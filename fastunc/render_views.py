@@ -13,7 +13,7 @@ resolution; in ``--split`` mode the frames are loaded at ``fit downscale * D``).
 
 Output folder (default ``RUN/render/<poses file stem>`` or ``RUN/render/split-<split>``) is a
 frames-layout scene that :func:`fastunc.scene.load_scene` reads (SCR training takes it as extra
-data, ``fastunc scr-train --extra``)::
+data, ``fastunc scr train --extra``)::
 
     camera-intrinsics.txt          3x3 K of every view
     split_all.txt                  the complete views, one name a line
