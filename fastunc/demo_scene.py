@@ -44,7 +44,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .geometry import look_at, pixel_rays
 
@@ -487,8 +487,8 @@ def _write_demo(out: Path, cfg: DemoSceneConfig) -> None:
         (fdir / f"{name}.pose.txt").write_text(_matrix_text(c2w))
 
     with ThreadPoolExecutor(max(1, min(2, os.cpu_count() or 1))) as pool:  # numpy releases the GIL
-        list(tqdm(pool.map(write_frame, range(len(names))), total=len(names), desc="demo scene",
-                  unit="frame", leave=False, disable=None))
+        list(progress_bar(pool.map(write_frame, range(len(names))), total=len(names), desc="demo scene",
+                          unit="frame", leave=False, disable=None))
     (out / "camera-intrinsics.txt").write_text(_matrix_text(K))
     (out / "split_train.txt").write_text("\n".join(names[: len(train)]) + "\n")
     (out / "split_test.txt").write_text("\n".join(names[len(train):]) + "\n")

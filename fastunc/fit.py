@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import FusedAdam, OccupancyGrid
@@ -372,7 +372,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             "train_frames": data.names, "image_hw": [data.H, data.W], "K": data.K[0].tolist(),
         })
 
-    bar = tqdm(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress)
     stats = {}
     rays_done, t_window = 0, time.perf_counter()
     t0 = time.perf_counter()

@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .geometry import invert_pose, pose_errors
 from .io import atomic_write_json, atomic_write_png, atomic_write_text
@@ -301,7 +301,7 @@ def _imwrite(path: str | Path, img_bgr: np.ndarray) -> Path:
 def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
     """Localize each frame; returns one record per frame (errors, pose, counts, timings)."""
     records = []
-    for fr in tqdm(frames, desc=f"localize ({cfg.mode})", unit="query", dynamic_ncols=True):
+    for fr in progress_bar(frames, desc=f"localize ({cfg.mode})", unit="query"):
         t0 = time.perf_counter()
         pred = predict_frame(net, fr.rgb, ckpt["center"])
         t_net = time.perf_counter() - t0

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .fit import load_run, preview_panel
 from .io import atomic_write_json, atomic_write_png
@@ -58,7 +58,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     abs_err, sq_err = [], []
     out_dir = Path(cfg.run) / "eval"
     t0 = time.perf_counter()
-    for i, f in enumerate(tqdm(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
+    for i, f in enumerate(progress_bar(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
         H, W = f.hw
         r = render_image(model, grid, fcfg.march, f.K, f.c2w, H, W, backend=fcfg.backend)
         gt = f.rgb.astype(np.float32) / 255.0

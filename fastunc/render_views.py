@@ -58,7 +58,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .candidates import in_bounds
 from .geometry import check_intrinsics, scale_intrinsics
@@ -340,7 +340,7 @@ def render_views(cfg: RenderConfig, progress: bool = True) -> dict:
     init_taichi()
     rows, n_rendered, seconds = [], 0, 0.0
     oob = ~in_bounds(np.stack([v.c2w[:3, 3] for v in views]), aabb)
-    bar = tqdm(views, desc=f"render {out.name}", unit="view", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(views, desc=f"render {out.name}", unit="view", disable=not progress)
     for i, view in enumerate(bar):
         stem = f"frame-{i:06d}"
         if not cfg.force and _complete(fdir, stem) and np.allclose(read_pose_matrix(fdir / f"{stem}.pose.txt"),

@@ -82,7 +82,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .geometry import (backproject, check_intrinsics, check_pose, opengl_to_opencv, project,
                        scale_intrinsics, transform_points)
@@ -706,8 +706,8 @@ def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int
     workers = max(1, min(4, os.cpu_count() or 1))
     with ThreadPoolExecutor(workers) as pool:  # image decoding releases the GIL
         results = pool.map(lambda s: _load_frame(s, downscale, register_depth), sources)
-        frames = [f for f in tqdm(results, total=len(sources), desc=f"load {root.name}", unit="frame",
-                                  leave=False, disable=None if len(sources) >= 50 else True) if f is not None]
+        frames = [f for f in progress_bar(results, total=len(sources), desc=f"load {root.name}", unit="frame",
+                                          leave=False, disable=None if len(sources) >= 50 else True) if f is not None]
     if not frames:
         raise ValueError(f"{root}: no frame with valid depth" + (f" in split {split!r}" if split else ""))
     loaded = {f.name for f in frames}

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
+from .progress import progress_bar
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
@@ -475,7 +475,7 @@ def run_train(cfg: TrainConfig) -> Path:
     t_start = time.perf_counter()
     order = np.empty(0, np.int64)
     hist = open(run / "history.jsonl", "a")
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"scr train ({cfg.loss})", unit="step", dynamic_ncols=True)
+    bar = progress_bar(total=cfg.steps, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
     try:
         while step < cfg.steps:
             elapsed = elapsed0 + time.perf_counter() - t_start
@@ -555,7 +555,7 @@ def run_predict(cfg: PredictConfig) -> Path:
     out = Path(cfg.out) if cfg.out else _ckpt_path(cfg.run).parent / f"predict-{cfg.split}"
     out.mkdir(parents=True, exist_ok=True)
     preds = []
-    for fr in tqdm(frames, desc="scr predict", unit="frame", dynamic_ncols=True):
+    for fr in progress_bar(frames, desc="scr predict", unit="frame"):
         res = predict_frame(net, fr.rgb, ckpt["center"])
         atomic_save_npz(out / f"{fr.name}.scr.npz", **res)
         preds.append((fr.name, res))
