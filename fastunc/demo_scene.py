@@ -44,9 +44,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from .progress import progress_bar
 
 from .geometry import look_at, pixel_rays
+from .progress import progress_bar
 
 __all__ = [
     "DEMO_VERSION",

@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from .progress import progress_bar
 
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import FusedAdam, OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
+from .progress import progress_bar
 from .scene import Frame, load_scene, scene_bounds
 from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, render_rays
 

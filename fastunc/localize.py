@@ -34,11 +34,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from .progress import progress_bar
 
 from .geometry import invert_pose, pose_errors
 from .io import atomic_write_json, atomic_write_png, atomic_write_text
 from .poses import write_poses
+from .progress import progress_bar
 from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
 
 __all__ = [

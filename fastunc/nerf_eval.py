@@ -15,11 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from .progress import progress_bar
 
 from .fit import load_run, preview_panel
 from .io import atomic_write_json, atomic_write_png
 from .metrics import ause, psnr, spearman
+from .progress import progress_bar
 from .scene import load_scene
 from .unerf import render_image
 from .viz import hstack_panels, plot_curves

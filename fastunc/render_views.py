@@ -58,12 +58,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from .progress import progress_bar
 
 from .candidates import in_bounds
 from .geometry import check_intrinsics, scale_intrinsics
 from .io import atomic_save_npz, atomic_write_json, atomic_write_png, atomic_write_text, read_json
 from .poses import read_pose_matrix, read_matrix, read_poses
+from .progress import progress_bar
 from .scene import SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_HW, Frame, load_scene, read_rgb
 from .unerf import MarchConfig, render_image
 from .viz import colorize, hstack_panels

@@ -82,11 +82,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from .progress import progress_bar
 
 from .geometry import (backproject, check_intrinsics, check_pose, opengl_to_opencv, project,
                        scale_intrinsics, transform_points)
 from .poses import read_matrix, read_pose_matrix, read_poses
+from .progress import progress_bar
 
 __all__ = [
     "Frame",

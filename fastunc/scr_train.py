@@ -30,11 +30,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from .progress import progress_bar
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
+from .progress import progress_bar
 from .scene import downscale_frame, load_scene, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
