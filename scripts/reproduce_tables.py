@@ -1,0 +1,315 @@
+#!/usr/bin/env python
+"""Reproduce the paper's ablation tables (III, IV, V, VI) on one scene, resumably.
+
+One pipeline run (``fastunc pipeline``: U-NeRF fit, candidates, render, E-SCRNet on the real frames,
+high-score selection, finetuning on real ∪ selected, the same-steps control, localization) is the
+base; every other row reuses its fit, renders and E-SCRNet and adds only what differs:
+
+    Table III  selection policy at the same k: low / random / high (+ the same-steps control)
+    Table IV   SCRNet (L1) → + evidential (E-SCRNet) → + novel views (high-score views chosen among
+               *all* candidates, no pruning, no pixel weighting: κ = 1) → + pruning (the pipeline)
+    Table V    the base E-SCRNet with all / uncertain / confident correspondences (+ SCRNet, all)
+    Table VI   few-view ours vs SCRNet trained on *all* training frames (same steps)
+
+Seeds: the finetuning rows (high, low, random, no pruning, control) are repeated with seeds
+0 .. N−1 (``--seeds N``; the seed drives augmentation and batch order, and the random policy's
+draw); the tables give mean ± std over seeds and the per-seed values are in the JSON.  The nets
+trained from scratch (E-SCRNet, SCRNet, SCRNet on all frames) have one seed.
+
+Every unit of work writes its outputs atomically and is skipped when its report exists, so an
+interrupted run resumes where it stopped (the pipeline stages resume from their checkpoints).
+After every unit ``OUT/tables.md`` and ``OUT/tables.json`` are rewritten with what exists.
+
+    python scripts/reproduce_tables.py --demo --out runs/tables-demo             # ~25 min, 3 seeds
+    python scripts/reproduce_tables.py --scene ../shared/data/7scenes-redkitchen \\
+        --out runs/tables-redkitchen --seeds 1                                    # ~90 min
+
+``--config FILE`` (as ``fastunc pipeline --config``) lays pipeline settings over the preset's
+(``DEMO_SETTINGS`` for ``--demo``, :data:`SCENE_SETTINGS` otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fastunc.io import atomic_write_json, atomic_write_text, read_json
+from fastunc.localize import LocalizeConfig, run_localize
+from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, run_demo, run_pipeline, stage_configs
+from fastunc.scr_train import load_checkpoint, load_frames, run_train
+from fastunc.select import run_select
+
+log = logging.getLogger("reproduce_tables")
+
+#: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
+#: pipeline fits the issue's 60 minutes on two cores: fit 1500 steps (~8 min), 200 candidates
+#: (~5 min of rendering), E-SCRNet 2000 steps (~13 min), finetuning and control 1000 steps each.
+SCENE_SETTINGS: dict = {
+    "every": 4, "k": 100, "downscale": 2,
+    "fit": {"iters": 1500},
+    "scr": {"steps": 2000, "ckpt_every": 250},
+    "finetune": {"lr": 5e-4, "steps": 1000, "ckpt_every": 250},
+}
+#: "No pruning": every candidate may be selected and every rendered pixel is trained on (κ = 1).
+_NO_PRUNE_SELECT = {"z_min": 0.0, "max_depth_var": 1e12, "max_color_var": 1e12, "prune_out_of_bounds": False,
+                    "min_reliable_fraction": 0.0, "pixel_max_color_var": 1e12, "pixel_max_depth_var": 1e12,
+                    "pixel_min_opacity": 0.0}
+_NO_PRUNE_TRAIN = {"max_color_var": 1e12, "max_depth_var": 1e12, "min_opacity": 0.0}
+#: Finetuning rows: name -> (selection policy or None for the control, pruned?)
+FINETUNE_ROWS = {"high": ("high", True), "low": ("low", True), "random": ("random", True),
+                 "noprune": ("high", False), "control": (None, True)}
+#: Summary keys the tables show.
+KEYS = ("acc_5cm_5deg", "acc_2cm_2deg", "acc_10cm_10deg", "median_t_cm", "median_r_deg", "mean_t_cm",
+        "mean_r_deg", "mean_coord_l1_m", "ransac_ms_mean", "query_ms_mean", "mean_correspondences")
+
+
+def _say(msg: str) -> None:
+    print(f"[tables] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# tables (pure functions of the collected results: tested in tests/test_reproduce_tables.py)
+
+
+def aggregate(per_seed: list[dict]) -> dict:
+    """Mean and std (ddof 0; 0 for one seed) of each summary key over seeds: ``{key: (mean, std, n)}``."""
+    out = {}
+    for k in KEYS:
+        v = np.array([s[k] for s in per_seed if k in s], np.float64)
+        v = v[np.isfinite(v)]
+        out[k] = (float(v.mean()), float(v.std()), int(v.size)) if v.size else (float("nan"), 0.0, 0)
+    return out
+
+
+def _cell(agg: dict, key: str, digits: int) -> str:
+    m, s, n = agg[key]
+    if n == 0:
+        return "n/a"
+    return f"{m:.{digits}f} ± {s:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
+
+
+def _pair(agg: dict, a: str, b: str) -> str:
+    return f"{_cell(agg, a, 2)}, {_cell(agg, b, 2)}"
+
+
+def tables_markdown(res: dict) -> str:
+    """The four tables from ``res`` (``OUT/tables.json``'s layout: ``rows[name] = [summary per seed]``)."""
+    rows, info = res["rows"], res.get("info", {})
+    agg = {name: aggregate(v) for name, v in rows.items() if v}
+
+    def line(label: str, name: str, cols, seeds: bool = False) -> str:
+        cells = [label] + ([str(max(n for _, _, n in agg[name].values())) if name in agg else "0"] if seeds else [])
+        cells += [c(agg[name]) if name in agg else "(not run)" for c in cols]
+        return "| " + " | ".join(cells) + " |"
+
+    acc = lambda a: _cell(a, "acc_5cm_5deg", 1)  # noqa: E731
+    med = lambda a: _pair(a, "median_t_cm", "median_r_deg")  # noqa: E731
+    mean = lambda a: _pair(a, "mean_t_cm", "mean_r_deg")  # noqa: E731
+    l1 = lambda a: _cell(a, "mean_coord_l1_m", 3)  # noqa: E731
+    k = info.get("k", "k")
+    out = [f"# Paper tables on `{res.get('scene', '?')}`", "",
+           f"Few-view: every {info.get('every', '?')}th training frame ({info.get('n_real', '?')} frames), "
+           f"downscale {info.get('downscale', '?')}; E-SCRNet {info.get('scr_steps', '?')} steps, finetuning "
+           f"+{info.get('finetune_steps', '?')} steps on real ∪ {k} rendered views (of {info.get('n_candidates', '?')} "
+           f"candidates); {info.get('n_queries', '?')} test queries. Mean ± std over seeds where a row has several "
+           "(the `seeds` column). E-SCRNet rows localize with the confident 60 % of correspondences, SCRNet rows "
+           "with all.", "",
+           "## Table IV-style: what each part brings", "",
+           "| method | seeds | % < 5 cm, 5° | median (cm, °) | mean (cm, °) | coord L1 (m) |",
+           "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for label, name in (("SCRNet (L1)", "scrnet"), ("+ evidential (E-SCRNet)", "escrnet"),
+                        ("+ more steps, no views (control)", "control"),
+                        (f"+ novel views (top-{k} of all candidates, no pruning, κ = 1)", "noprune"),
+                        ("+ novel views + pruning (ours)", "high")):
+        out.append(line(label, name, (acc, med, mean, l1), seeds=True))
+    out += ["", f"## Table III-style: selection policy, same k = {k}", "",
+            "| policy | seeds | median (cm, °) | mean (cm, °) | coord L1 (m) | % < 5 cm, 5° |",
+            "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for label, name in (("low score", "low"), ("random", "random"), ("high score (ours)", "high"),
+                        ("no views, same steps (control)", "control")):
+        out.append(line(label, name, (med, mean, l1, acc), seeds=True))
+    out += ["", "## Table V-style: which correspondences go into RANSAC", "",
+            "| net / correspondences | % < 5 cm, 5° | median (cm, °) | corr. / query | RANSAC (ms) |",
+            "| --- | ---: | ---: | ---: | ---: |"]
+    cols = (acc, med, lambda a: _cell(a, "mean_correspondences", 0), lambda a: _cell(a, "ransac_ms_mean", 1))
+    for label, name in (("SCRNet, all", "scrnet"), ("E-SCRNet, all", "escrnet_all"),
+                        ("E-SCRNet, uncertain 40 %", "escrnet_uncertain"),
+                        ("E-SCRNet, confident 60 %", "escrnet")):
+        out.append(line(label, name, cols))
+    out += ["", "## Table VI-style: few-view ours vs a baseline trained on all frames", "",
+            "| method | % < 5 cm, 5° | median (cm, °) | mean (cm, °) |",
+            "| --- | ---: | ---: | ---: |"]
+    for label, name in ((f"SCRNet, all {info.get('n_all', '?')} training frames", "scrnet_all"),
+                        (f"SCRNet, few-view ({info.get('n_real', '?')} frames)", "scrnet"),
+                        (f"ours, few-view ({info.get('n_real', '?')} frames + {k} selected views)", "high")):
+        out.append(line(label, name, (acc, med, mean)))
+    if res.get("seconds"):
+        out += ["", "## Wall time (seconds, this machine)", "", "| unit | seconds |", "| --- | ---: |"]
+        out += [f"| {u} | {s:.0f} |" for u, s in res["seconds"].items()]
+        base = res.get("pipeline_seconds")
+        if base:
+            out += [f"| **base pipeline, all stages** | **{base:.0f}** |"]
+    return "\n".join(out) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------
+# running
+
+
+class Reproduction:
+    """The base pipeline and the extra rows, in ``out``; ``results`` is what ``tables.json`` holds."""
+
+    def __init__(self, cfg: PipelineConfig, out: Path, seeds: int, demo_config: dict | None = None):
+        self.cfg, self.out, self.seeds, self.demo_config = cfg, out, seeds, demo_config
+        self.base = Path(cfg.out)
+        self.path = out / "tables.json"
+        self.results = read_json(self.path) if self.path.is_file() else {}
+        self.results.update(scene=cfg.scene, seeds=seeds)
+        self.results.setdefault("rows", {})
+        self.results.setdefault("seconds", {})
+        self._frames = None
+
+    def save(self) -> None:
+        atomic_write_json(self.path, self.results)
+        atomic_write_text(self.out / "tables.md", tables_markdown(self.results))
+
+    def _record(self, row: str, seed: int, summary: dict, unit: str, seconds: float | None) -> None:
+        per = self.results["rows"].setdefault(row, [])
+        while len(per) <= seed:
+            per.append({})
+        per[seed] = {k: summary[k] for k in KEYS if k in summary}
+        if seconds is not None:
+            self.results["seconds"][unit] = seconds
+        self.save()
+
+    def frames(self, lc: LocalizeConfig):
+        if self._frames is None:
+            self._frames = load_frames(lc.scene, lc.split, lc.every, int(self.cfg.downscale))
+        return self._frames
+
+    def localize(self, run: Path, name: str, mode: str) -> dict:
+        lc = dataclasses.replace(self.configs["localize"]["real"], run=str(run), out=str(run / f"localize-{mode}"),
+                                 mode=mode)
+        rep = Path(lc.out) / "report.json"
+        if rep.is_file():
+            return read_json(rep)["summary"]
+        _say(f"localize {name} ({mode})")
+        return run_localize(lc, frames=self.frames(lc))["summary"]
+
+    def train(self, tc, name: str) -> float | None:
+        """Train (or resume) ``tc`` unless its run is complete; returns its seconds, None if skipped."""
+        done = Path(tc.out) / "done.json"
+        if done.is_file():
+            return None
+        _say(f"train {name} -> {tc.out} ({tc.steps} steps, loss {tc.loss})")
+        t0 = time.perf_counter()
+        run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
+        seconds = time.perf_counter() - t0
+        atomic_write_json(done, {"seconds": seconds})
+        return seconds
+
+    def run(self) -> None:
+        t0 = time.perf_counter()
+        if self.demo_config is not None:  # the demo: its scene is generated if absent
+            report = run_demo(str(self.base), config=self.demo_config, progress=_say)
+        else:
+            report = run_pipeline(self.cfg, progress=_say)
+        self.configs = stage_configs(self.cfg)
+        scr, ft = self.configs["scr"], self.configs["finetune"]
+        sel_cfg = self.configs["select"]
+        self.results["pipeline_seconds"] = report["total_stage_seconds"]
+        for s in report["stages"]:
+            self.results["seconds"][f"pipeline: {s['stage']}"] = s["seconds"]
+        by_net = {r["net"]: r["summary"] for r in report["results"]}
+        self.results["info"] = {
+            "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
+            "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
+            "scr_steps": scr.steps, "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
+            "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]}
+        self._record("escrnet", 0, by_net["real"], "", None)
+        self._record("high", 0, by_net["finetuned"], "", None)
+        if "control" in by_net:
+            self._record("control", 0, by_net["control"], "", None)
+        _say(f"base pipeline done ({time.perf_counter() - t0:.0f} s this invocation)")
+
+        # Table V: the base E-SCRNet with all and with the uncertain correspondences
+        for mode in ("all", "uncertain"):
+            t = time.perf_counter()
+            s = self.localize(self.base / "scr", "E-SCRNet", mode)
+            self._record(f"escrnet_{mode}", 0, s, f"localize E-SCRNet {mode}", time.perf_counter() - t)
+
+        rows = self.out / "rows"
+        # Tables III / IV: the other finetuning rows, seed 0 first (all rows), then the further seeds
+        for seed in range(self.seeds):
+            for name, (policy, pruned) in FINETUNE_ROWS.items():
+                if seed == 0 and name in ("high", "control"):
+                    continue  # the base pipeline's
+                if name == "control" and not self.cfg.control:
+                    continue
+                tag = f"{name}-s{seed}"
+                extra = []
+                if policy is not None:
+                    sel_file = rows / f"select-{name}-s{seed}.json" if policy == "random" else rows / f"select-{name}.json"
+                    if not sel_file.is_file():
+                        sc = dataclasses.replace(sel_cfg, policy=policy, seed=seed, out=str(sel_file), previews=True,
+                                                 **({} if pruned else _NO_PRUNE_SELECT))
+                        _say(f"select {name} -> {sel_file}")
+                        run_select(sc)
+                    extra = [str(sel_file)]
+                tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
+                                         **({} if pruned else _NO_PRUNE_TRAIN))
+                secs = self.train(tc, tag)
+                s = self.localize(Path(tc.out), tag, "confident")
+                self._record(name, seed, s, f"finetune {tag}", secs)
+            if seed == 0:
+                # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
+                for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
+                    tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
+                    secs = self.train(tc, name)
+                    s = self.localize(Path(tc.out), name, "all")
+                    if name == "scrnet_all":
+                        self.results["info"]["n_all"] = int(load_checkpoint(tc.out)[1]["n_real"])
+                    self._record(name, 0, s, f"train {name}", secs)
+        _say(f"tables: {self.out / 'tables.md'}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scene", help="scene folder (7-Scenes-like)")
+    src.add_argument("--demo", action="store_true", help="the built-in demo scene (generated into OUT/pipeline/scene)")
+    ap.add_argument("--out", required=True, help="output folder (base pipeline in OUT/pipeline, rows in OUT/rows)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds of the finetuning rows (default 3)")
+    ap.add_argument("--config", help="pipeline settings (JSON/TOML) over the preset's")
+    args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error("--seeds: must be >= 1")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    out = Path(args.out)
+    extra = {}
+    if args.config:
+        from fastunc.fit import read_config_file
+
+        extra = read_config_file(args.config)
+    if args.demo:
+        cfg = PipelineConfig(scene=str(out / "pipeline" / "scene"), out=str(out / "pipeline")).merged(DEMO_SETTINGS)
+    else:
+        if not Path(args.scene).is_dir():
+            ap.error(f"--scene {args.scene}: not a folder")
+        cfg = PipelineConfig(scene=args.scene, out=str(out / "pipeline")).merged(SCENE_SETTINGS)
+    cfg = cfg.merged(extra).validate()
+    out.mkdir(parents=True, exist_ok=True)
+    Reproduction(cfg, out, args.seeds, extra if args.demo else None).run()
+    print((out / "tables.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

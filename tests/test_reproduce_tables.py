@@ -1,0 +1,77 @@
+"""scripts/reproduce_tables.py: the tables from hand-made results, and a tiny end-to-end run that
+resumes without retraining anything."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from fastunc.demo_scene import make_demo_scene
+from test_pipeline import TINY
+
+_SPEC = importlib.util.spec_from_file_location("reproduce_tables",
+                                               Path(__file__).resolve().parents[1] / "scripts" / "reproduce_tables.py")
+rt = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(rt)
+
+
+def _summary(t_cm, acc=50.0):
+    return {"acc_5cm_5deg": acc, "median_t_cm": t_cm, "median_r_deg": t_cm / 10, "mean_t_cm": 2 * t_cm,
+            "mean_r_deg": t_cm / 5, "mean_coord_l1_m": t_cm / 100, "ransac_ms_mean": 10.0,
+            "mean_correspondences": 100.0}
+
+
+def test_aggregate_mean_std_over_finite_seeds():
+    agg = rt.aggregate([_summary(4.0), _summary(6.0), {**_summary(5.0), "median_t_cm": math.inf}])
+    assert agg["mean_t_cm"] == pytest.approx((10.0, 1.632993, 3), rel=1e-5)
+    assert agg["median_t_cm"] == pytest.approx((5.0, 1.0, 2))  # the inf seed is left out
+    assert agg["acc_2cm_2deg"][2] == 0  # a key no seed has
+
+
+def test_tables_markdown_rows_and_missing_rows():
+    res = {"scene": "s", "info": {"k": 7, "every": 4, "n_real": 10, "n_all": 40},
+           "rows": {"high": [_summary(4.0), _summary(6.0)], "scrnet": [_summary(9.0, acc=12.5)]}}
+    md = rt.tables_markdown(res)
+    for title in ("Table IV", "Table III", "Table V", "Table VI"):
+        assert title in md
+    assert "| high score (ours) | 2 | 5.00 ± 1.00, 0.50 ± 0.10 |" in md
+    assert "| SCRNet (L1) | 1 | 12.5 | 9.00, 0.90 |" in md
+    assert "| low score | 0 | (not run) |" in md
+    assert "SCRNet, all 40 training frames" in md and "k = 7" in md
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_demo_scene(tmp_path_factory.mktemp("rt") / "scene", width=64, height=48, n_train=12, n_test=3,
+                           supersample=1)
+
+
+def test_tiny_run_end_to_end_then_resumes(scene, tmp_path, monkeypatch):
+    cfg = tmp_path / "tiny.json"
+    # the tiny fit's views are noisy: pixel thresholds off too, so the selected views are trained on
+    cfg.write_text(json.dumps({**TINY, "finetune": {"max_color_var": 10.0, "max_depth_var": 10.0, "min_opacity": 0.0}}))
+    out = tmp_path / "tables"
+    args = ["--scene", str(scene), "--out", str(out), "--seeds", "2", "--config", str(cfg)]
+    assert rt.main(args) == 0
+    res = json.loads((out / "tables.json").read_text())
+    n = {name: len(v) for name, v in res["rows"].items()}
+    assert n == {"escrnet": 1, "escrnet_all": 1, "escrnet_uncertain": 1, "high": 2, "control": 2, "low": 2,
+                 "random": 2, "noprune": 2, "scrnet": 1, "scrnet_all": 1}
+    assert res["info"]["n_real"] == 4 and res["info"]["n_all"] == 12
+    # the selected views reached finetuning: k = 3 extra views over the 4 real frames
+    from fastunc.scr_train import load_checkpoint
+    assert int(load_checkpoint(out / "rows" / "low-s0")[1]["n_views"]) == 4 + 3
+    assert int(load_checkpoint(out / "rows" / "control-s1")[1]["n_views"]) == 4
+    md = (out / "tables.md").read_text()
+    assert "(not run)" not in md
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished row was trained again")
+
+    monkeypatch.setattr(rt, "run_train", no_training)
+    monkeypatch.setattr(rt, "run_select", no_training)
+    monkeypatch.setattr(rt, "run_localize", no_training)
+    assert rt.main(args) == 0
+    assert json.loads((out / "tables.json").read_text())["rows"] == res["rows"]
