@@ -77,6 +77,7 @@ class FitConfig:
     train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
+    grid_unknown_stride: int = 8  # seed cells invalid-depth pixels look at (every N-th pixel; 0 = off): unseen_cells
     grid_update_every: int = 200  # refresh period (steps); 0 = never
     grid_warmup: int = 400  # first refresh after this many steps
     grid_threshold: float = 0.5  # density (1/m) under which a cell is pruned
@@ -93,6 +94,8 @@ class FitConfig:
         for name in ("zeta", "zeta_depth"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.grid_unknown_stride < 0:
+            raise ValueError(f"grid_unknown_stride must be >= 0, got {self.grid_unknown_stride}")
         for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -188,6 +191,59 @@ def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tenso
         p = backproject(f.depth, f.K, f.c2w)[f.valid]
         pts.append(p[:: max(1, math.ceil(len(p) / max_per_frame))])
     return torch.from_numpy(np.concatenate(pts).astype(np.float32))
+
+
+def unseen_cells(frames: list[Frame], grid: OccupancyGrid, stride: int = 8, near: float = 0.05,
+                 margin_cells: float = 2.0, dilate: int = 1, chunk: int = 1 << 21) -> torch.Tensor:
+    """[res**3] bool: cells that invalid-depth pixels look at and no valid-depth ray saw empty.
+
+    Depth sensors miss dark, shiny, distant and (after registration to a wider colour camera) border
+    pixels; seeding the grid only from valid depth leaves what those pixels see unmarched, untrained
+    and rendered as holes.  Every ``stride``-th pixel (in u and v) of each frame casts a ray from
+    ``near``: a valid pixel's ray carves the cells in front of its surface (up to ``margin_cells``
+    cells before it) as known free space; an invalid pixel's ray collects the cells it crosses until
+    it enters a cell the grid already occupies (what lies behind is hidden) or leaves the box.  The
+    collected cells are dilated by ``dilate`` cells (the rays are ``stride`` pixels apart); the
+    result (collected minus carved, minus already occupied) is what :func:`fit` adds to the
+    occupancy prior; the density refresh during training prunes what the field finds empty there.
+    Samples are taken every half cell, so no crossed cell is skipped.
+    """
+    res = grid.resolution
+    cell = float(grid.cell_size.min())
+    step = 0.5 * cell
+    lo, hi = grid.aabb[:3], grid.aabb[3:]
+    occupied = grid.occupied.bool()
+    unknown = torch.zeros(res ** 3, dtype=torch.bool)
+    free = torch.zeros(res ** 3, dtype=torch.bool)
+    for f in frames:
+        H, W = f.hw
+        v, u = torch.meshgrid(torch.arange(stride // 2, H, stride), torch.arange(stride // 2, W, stride),
+                              indexing="ij")
+        u, v = u.reshape(-1), v.reshape(-1)
+        o, d, dz = camera_rays(torch.from_numpy(f.K).float(), torch.from_numpy(f.c2w).float(), u, v)
+        z = torch.from_numpy(f.depth)[v, u]
+        inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+        t_exit = torch.maximum((lo - o) * inv, (hi - o) * inv).amin(1)  # where the ray leaves the box
+        t_end = torch.where(z > 0, z / dz - margin_cells * cell, t_exit)
+        for mask, target in ((z <= 0, unknown), (z > 0, free)):
+            oo, dd, te = o[mask], d[mask], t_end[mask]
+            if not te.numel() or float(te.max()) <= near:
+                continue
+            n = int(math.ceil(float(te.max() - near) / step)) + 1
+            t = near + step * torch.arange(n, dtype=torch.float32)
+            per = max(1, chunk // n)
+            for i in range(0, len(oo), per):
+                pts = oo[i:i + per, None, :] + t[None, :, None] * dd[i:i + per, None, :]  # [r, n, 3]
+                keep = (t[None, :] <= te[i:i + per, None]) & ((pts >= lo) & (pts < hi)).all(-1)
+                idx = grid.cell_index(pts.reshape(-1, 3)).view(keep.shape)
+                if target is unknown:  # stop at the first occupied cell: what lies behind is hidden
+                    keep &= torch.cumsum((occupied[idx] & keep).int(), 1) == 0
+                target[idx[keep]] = True
+    if dilate > 0:
+        g = torch.nn.functional.max_pool3d(unknown.view(1, 1, res, res, res).float(), 2 * dilate + 1, stride=1,
+                                           padding=dilate)
+        unknown = g.view(-1) > 0
+    return unknown & ~free & ~occupied
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,6 +412,13 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         model = UNeRF(cfg.field, aabb, seed=cfg.seed)
         grid = OccupancyGrid(aabb, cfg.grid_resolution)
         grid.mark_points(depth_points(frames), dilate=cfg.grid_dilate)
+        if cfg.grid_unknown_stride:
+            t_u = time.perf_counter()
+            unseen = unseen_cells(frames, grid, stride=cfg.grid_unknown_stride)
+            grid.mark_cells(unseen)
+            log.info("occupancy prior: %.1f %% of cells from valid depth + %.1f %% along invalid-depth rays "
+                     "(%.1f s)", 100 * (grid.occupied_fraction - unseen.float().mean().item()),
+                     100 * unseen.float().mean().item(), time.perf_counter() - t_u)
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
     prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()

@@ -101,8 +101,15 @@ class OccupancyGrid:
             g = hit.view(1, 1, r, r, r).float()
             g = torch.nn.functional.max_pool3d(g, 2 * dilate + 1, stride=1, padding=dilate)
             hit = g.view(-1) > 0
-        self.density[hit] = torch.maximum(self.density[hit], torch.tensor(value))
-        self.occupied |= hit.to(torch.uint8)
+        self.mark_cells(hit, value)
+
+    def mark_cells(self, cells: torch.Tensor, value: float = 1e3) -> None:
+        """Raise the density of the cells where ``cells`` [res**3] (bool) is set to ``value``; occupy them."""
+        if cells.shape != self.density.shape or cells.dtype != torch.bool:
+            raise ValueError(f"cells: expected a bool tensor of shape {tuple(self.density.shape)}, got "
+                             f"{cells.dtype} {tuple(cells.shape)}")
+        self.density[cells] = torch.maximum(self.density[cells], torch.tensor(value))
+        self.occupied |= cells.to(torch.uint8)
 
     def update(
         self,

@@ -123,3 +123,64 @@ def test_bad_run_folders_and_configs(tmp_path):
     toml.write_text("iters = 7\n[march]\nstep = 0.02\n")
     cfg = FitConfig.from_dict(read_config_file(toml))
     assert cfg.iters == 7 and cfg.march.step == 0.02
+
+
+def _wall_frame(invalid: slice, H=32, W=32):
+    """A camera at (0.5, 0.5, 0.05) looking +z at a wall at z = 0.8; the pixels in rows/cols ``invalid``
+    have no depth."""
+    from fastunc.scene import Frame
+
+    K = np.array([[16.0, 0, 16.0], [0, 16.0, 16.0], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.5, 0.5, 0.05]
+    depth = np.full((H, W), 0.75, np.float32)
+    depth[invalid, invalid] = 0.0
+    return Frame(name="f", rgb=np.zeros((H, W, 3), np.uint8), depth=depth, K=K, c2w=c2w)
+
+
+def _cell_of(grid, p):
+    return int(grid.cell_index(torch.tensor([p], dtype=torch.float32))[0])
+
+
+def test_unseen_cells_seed_what_invalid_pixels_look_at():
+    from fastunc.fit import depth_points, unseen_cells
+    from fastunc.kernels import OccupancyGrid
+
+    frame = _wall_frame(slice(12, 20))
+    grid = OccupancyGrid(torch.tensor([0.0, 0, 0, 1, 1, 1]), 16)
+    grid.mark_points(depth_points([frame]), dilate=0)
+    before = grid.occupied.clone()
+    unseen = unseen_cells([frame], grid, stride=1, dilate=0)
+    assert unseen.any()
+    assert not (unseen & before.bool()).any()  # never a cell the depth already occupies
+    centers = grid.cell_centers()[unseen]
+    # only inside the hole's frustum (half-width 4/16 of z at most, plus a cell), never behind the wall elsewhere
+    rel = (centers[:, :2] - 0.5).abs().amax(1)
+    assert (rel <= 0.25 * (centers[:, 2] - 0.05) + 1.5 / 16).all()
+    # the hole's central ray is collected up to the box exit, past the wall's depth (near the camera
+    # the frustum is narrower than a cell and valid rays carve the cells it crosses)
+    assert not unseen[_cell_of(grid, [0.5, 0.5, 0.2])]
+    for z in (0.5, 0.9):
+        assert unseen[_cell_of(grid, [0.5, 0.5, z])], z
+    # free space in front of valid pixels is carved; behind the valid wall stays unknown (hidden)
+    assert not unseen[_cell_of(grid, [0.1, 0.1, 0.5])]
+    assert not unseen[_cell_of(grid, [0.1, 0.1, 0.95])]
+    # no invalid pixels: nothing to seed
+    assert not unseen_cells([_wall_frame(slice(0, 0))], grid, stride=1).any()
+
+
+def test_unseen_cells_stop_at_the_first_occupied_cell():
+    from fastunc.fit import unseen_cells
+    from fastunc.kernels import OccupancyGrid
+
+    frame = _wall_frame(slice(0, 32))  # no valid depth at all
+    grid = OccupancyGrid(torch.tensor([0.0, 0, 0, 1, 1, 1]), 16)
+    blocker = _cell_of(grid, [0.5, 0.5, 0.5])
+    cells = torch.zeros(16 ** 3, dtype=torch.bool)
+    cells[blocker] = True
+    grid.mark_cells(cells)
+    unseen = unseen_cells([frame], grid, stride=1, dilate=0)
+    assert unseen[_cell_of(grid, [0.5, 0.5, 0.3])] and not unseen[blocker]
+    assert not unseen[_cell_of(grid, [0.5, 0.5, 0.8])]  # behind the blocker on the central rays
+    with pytest.raises(ValueError, match="cells"):
+        grid.mark_cells(cells.float())
