@@ -77,7 +77,8 @@ class FitConfig:
     train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
-    grid_unknown_stride: int = 8  # seed cells invalid-depth pixels look at (every N-th pixel; 0 = off): unseen_cells
+    grid_unknown_stride: int = 0  # seed cells invalid-depth pixels look at, every N-th pixel (0 = off; 8 measured
+    # on RedKitchen: +0.6 dB but depth MAE 9.5 -> 24.7 cm, docs/RESULTS.md): unseen_cells
     grid_update_every: int = 200  # refresh period (steps); 0 = never
     grid_warmup: int = 400  # first refresh after this many steps
     grid_threshold: float = 0.5  # density (1/m) under which a cell is pruned
