@@ -47,7 +47,8 @@ class FieldConfig:
     hidden: int = 32  # density MLP width (64 cost ~1.5x per step for no measured gain on the demo)
     geo_dim: int = 15  # geometry features passed to the color MLP
     color_hidden: int = 32  # color MLP width
-    sh_degree: int = 4  # spherical-harmonics degree of the view-direction encoding (deg**2 dims)
+    sh_degree: int = 2  # spherical-harmonics degree of the view-direction encoding (deg**2 dims); 2 beat 4:
+    # demo +1.0 dB, RedKitchen level (docs/BENCHMARKS.md)
     svar_floor: float = 1e-4  # floor of the per-sample color variance
     bf16: str = "off"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
 
