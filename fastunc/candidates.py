@@ -156,12 +156,8 @@ class _Checker:
         self.aabb = grid.aabb.double().numpy()
         cell = float(grid.cell_size.min())
         self.cell = cell
-        r = grid.resolution
         k = int(math.ceil(cfg.clearance / cell)) if cfg.clearance > 0 else 0
-        occ = grid.occupied.view(1, 1, r, r, r).float()  # flat ix + iy r + iz r^2 -> [z, y, x]
-        if k > 0:
-            occ = torch.nn.functional.max_pool3d(occ, 2 * k + 1, stride=1, padding=k)
-        self.blocked = occ.view(-1) > 0
+        self.blocked = grid.dilate(grid.occupied.bool(), k)
         H, W = hw
         self.K_probe = scale_intrinsics(K, cfg.probe_w / W)
         self.K_probe[1, :] = scale_intrinsics(K, cfg.probe_h / H)[1, :]

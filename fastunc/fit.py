@@ -240,11 +240,7 @@ def unseen_cells(frames: list[Frame], grid: OccupancyGrid, stride: int = 8, near
                 if target is unknown:  # stop at the first occupied cell: what lies behind is hidden
                     keep &= torch.cumsum((occupied[idx] & keep).int(), 1) == 0
                 target[idx[keep]] = True
-    if dilate > 0:
-        g = torch.nn.functional.max_pool3d(unknown.view(1, 1, res, res, res).float(), 2 * dilate + 1, stride=1,
-                                           padding=dilate)
-        unknown = g.view(-1) > 0
-    return unknown & ~free & ~occupied
+    return grid.dilate(unknown, dilate) & ~free & ~occupied
 
 
 # --------------------------------------------------------------------------------------------

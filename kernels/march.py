@@ -96,12 +96,15 @@ class OccupancyGrid:
         inside = ((points >= self.aabb[:3]) & (points < self.aabb[3:])).all(1)
         hit = torch.zeros(self.density.shape, dtype=torch.bool)
         hit[self.cell_index(points[inside])] = True
-        if dilate > 0:
-            r = self.resolution
-            g = hit.view(1, 1, r, r, r).float()
-            g = torch.nn.functional.max_pool3d(g, 2 * dilate + 1, stride=1, padding=dilate)
-            hit = g.view(-1) > 0
-        self.mark_cells(hit, value)
+        self.mark_cells(self.dilate(hit, dilate), value)
+
+    def dilate(self, cells: torch.Tensor, k: int) -> torch.Tensor:
+        """[res**3] bool ``cells`` grown by ``k`` cells along every axis (a (2k+1)^3 box); ``k <= 0``: as is."""
+        if k <= 0:
+            return cells
+        r = self.resolution
+        g = torch.nn.functional.max_pool3d(cells.view(1, 1, r, r, r).float(), 2 * k + 1, stride=1, padding=k)
+        return g.view(-1) > 0
 
     def mark_cells(self, cells: torch.Tensor, value: float = 1e3) -> None:
         """Raise the density of the cells where ``cells`` [res**3] (bool) is set to ``value``; occupy them."""

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import sys
 import time
@@ -45,8 +44,6 @@ from fastunc.localize import LocalizeConfig, run_localize
 from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, run_demo, run_pipeline, stage_configs
 from fastunc.scr_train import load_checkpoint, load_frames, run_train
 from fastunc.select import run_select
-
-log = logging.getLogger("reproduce_tables")
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
 #: pipeline fits the issue's 60 minutes on two cores: fit 1500 steps (~8 min), 200 candidates
