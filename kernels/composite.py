@@ -24,7 +24,10 @@ Backward (hand-written), with ``g_i = dL/dw_i`` taking all ``w`` as independent:
 
 The suffix sum runs in a reverse loop (a "total minus prefix" form cancels badly in fp32). The
 forward stores each used sample's ``T_i`` and ``w_i``; the backward reads them (``T_{k+1} =
-T_k - w_k``) instead of re-evaluating ``exp``.
+T_k - w_k``) instead of re-evaluating ``exp``. The backward sweeps each ray twice: front to back
+(``g_i``, and the colour and variance gradients), then back to front for the suffix sum over data
+the first sweep left in cache -- a single reverse sweep over the packed arrays ran 2-3x slower at
+2^20 samples (the reverse streams miss the prefetcher).
 
 Why not Taichi autodiff: ``kernel.grad`` gives silently wrong gradients or crashes on CPU for
 loops that carry a local across a dynamic inner loop (taichi issues #8356, #8027) -- exactly
@@ -166,9 +169,9 @@ def _kernels(dtype: torch.dtype):
     def fwd(
         sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
         t_thresh: real,
-        color: arr2, color_var: arr1, depth: arr1, depth_var: arr1, opacity: arr1,
-        trans_out: arr1, w_out: arr1, n_used: iarr1,
+        color: arr2, scalars: arr2, tw: arr2, n_used: iarr1,
     ):
+        # scalars: [4, R] rows color_var, depth, depth_var, opacity; tw: [2, S] rows T_i, w_i
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
             count = packed_info[r, 1]
@@ -186,8 +189,8 @@ def _kernels(dtype: torch.dtype):
                 i = start + k
                 e = ti.exp(-sigmas[i] * deltas[i])
                 w = T * (1.0 - e)
-                trans_out[i] = T
-                w_out[i] = w
+                tw[0, i] = T
+                tw[1, i] = w
                 o += w
                 cr += w * rgbs[i, 0]
                 cg += w * rgbs[i, 1]
@@ -197,58 +200,63 @@ def _kernels(dtype: torch.dtype):
                 T *= e
                 used += 1
             vz = ti.cast(0.0, real)
-            for k in range(used):  # second pass: centred sum avoids E[t^2] - z^2 cancellation
+            for k in range(used):  # second pass (cache-hot): centred sum avoids E[t^2] - z^2 cancellation
                 i = start + k
-                vz += w_out[i] * (t[i] - z) * (t[i] - z)
+                vz += tw[1, i] * (t[i] - z) * (t[i] - z)
             color[r, 0] = cr
             color[r, 1] = cg
             color[r, 2] = cb
-            color_var[r] = vc
-            depth[r] = z
-            depth_var[r] = vz
-            opacity[r] = o
+            scalars[0, r] = vc
+            scalars[1, r] = z
+            scalars[2, r] = vz
+            scalars[3, r] = o
             n_used[r] = used
 
     @ti.kernel
     def bwd(
-        sigmas: arr1, rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
-        depth: arr1, opacity: arr1, trans_in: arr1, w_in: arr1, n_used: iarr1,
-        g_color: arr2, g_color_var: arr1, g_depth: arr1, g_depth_var: arr1, g_opacity: arr1,
+        rgbs: arr2, svars: arr1, t: arr1, deltas: arr1, packed_info: iarr2,
+        scalars: arr2, tw: arr2, n_used: iarr1, g_color: arr2, g_scalars: arr2,
         v_sigmas: arr1, v_rgbs: arr2, v_svars: arr1,
     ):
+        # g_scalars: [4, R] rows dL/dV_c, dL/dz, dL/dV_z, dL/dO (the layout of the forward's scalars)
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
             count = packed_info[r, 1]
             used = n_used[r]
-            z = depth[r]
-            o = opacity[r]
+            z = scalars[1, r]
+            o = scalars[3, r]
             gcr = g_color[r, 0]
             gcg = g_color[r, 1]
             gcb = g_color[r, 2]
-            gvc = g_color_var[r]
-            gz = g_depth[r]
-            gvz = g_depth_var[r]
-            go = g_opacity[r]
-            suffix = ti.cast(0.0, real)  # sum_{i>k} w_i g_i
-            for kk in range(used):
-                k = used - 1 - kk
+            gvc = g_scalars[0, r]
+            gz = g_scalars[1, r]
+            gvz = g_scalars[2, r]
+            go = g_scalars[3, r]
+            # sweep 1, front to back (streams the inputs): g_i (kept in v_sigmas), dL/dc, dL/ds
+            for k in range(used):
                 i = start + k
-                T = trans_in[i]
-                w = w_in[i]
+                w = tw[1, i]
                 ti_ = t[i]
-                g = (
+                v_sigmas[i] = (
                     gcr * rgbs[i, 0] + gcg * rgbs[i, 1] + gcb * rgbs[i, 2]
                     + 2.0 * w * svars[i] * gvc
                     + ti_ * gz
                     + go
                     + gvz * ((ti_ - z) * (ti_ - z) - 2.0 * ti_ * z * (1.0 - o))
                 )
-                v_sigmas[i] = deltas[i] * ((T - w) * g - suffix)  # T_{k+1} = T_k (1 - alpha_k) = T_k - w_k
-                suffix += w * g
                 v_rgbs[i, 0] = w * gcr
                 v_rgbs[i, 1] = w * gcg
                 v_rgbs[i, 2] = w * gcb
                 v_svars[i] = w * w * gvc
+            # sweep 2, back to front over what sweep 1 left in cache: the suffix sum
+            suffix = ti.cast(0.0, real)  # sum_{i>k} w_i g_i
+            for kk in range(used):
+                i = start + used - 1 - kk
+                T = tw[0, i]
+                w = tw[1, i]
+                g = v_sigmas[i]
+                v_sigmas[i] = deltas[i] * ((T - w) * g - suffix)  # T_{k+1} = T_k (1 - alpha_k) = T_k - w_k
+                suffix += w * g
             for k in range(used, count):  # terminated samples: zero gradient
                 i = start + k
                 v_sigmas[i] = 0.0
@@ -267,39 +275,33 @@ class _Composite(torch.autograd.Function):
         n_rays = packed_info.shape[0]
         kw = dict(dtype=sigmas.dtype, device=sigmas.device)
         color = torch.zeros((n_rays, 3), **kw)
-        color_var = torch.zeros(n_rays, **kw)
-        depth = torch.zeros(n_rays, **kw)
-        depth_var = torch.zeros(n_rays, **kw)
-        opacity = torch.zeros(n_rays, **kw)
-        trans = torch.empty_like(sigmas)  # only the used samples are written and read
-        weights = torch.empty_like(sigmas)
+        scalars = torch.zeros((4, n_rays), **kw)  # color_var, depth, depth_var, opacity: rows stay contiguous
+        tw = torch.empty((2, sigmas.shape[0]), **kw)  # T_i, w_i; only the used samples are written and read
         n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
-        s, c, v = sigmas.detach(), rgbs.detach(), svars.detach()
+        c, v = rgbs.detach(), svars.detach()
         if n_rays > 0:
-            fwd(s, c, v, t, deltas, packed_info, t_thresh,
-                color, color_var, depth, depth_var, opacity, trans, weights, n_used)
-        ctx.save_for_backward(s, c, v, t, deltas, packed_info, depth, opacity, trans, weights, n_used)
+            fwd(sigmas.detach(), c, v, t, deltas, packed_info, t_thresh, color, scalars, tw, n_used)
+        ctx.save_for_backward(c, v, t, deltas, packed_info, scalars, tw, n_used)
+        color_var, depth, depth_var, opacity = scalars
         return color, color_var, depth, depth_var, opacity
 
     @staticmethod
     def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity):
-        s, c, v, t, deltas, packed_info, depth, opacity, trans, weights, n_used = ctx.saved_tensors
-        _, bwd = _kernels(s.dtype)
-        g = [
-            torch.zeros_like(ref) if gi is None else gi.contiguous()
-            for gi, ref in zip((g_color, g_color_var, g_depth, g_depth_var, g_opacity),
-                               (depth.new_zeros(depth.shape[0], 3), depth, depth, depth, opacity))
-        ]
+        c, v, t, deltas, packed_info, scalars, tw, n_used = ctx.saved_tensors
+        _, bwd = _kernels(c.dtype)
+        n_rays = packed_info.shape[0]
+        g_color = c.new_zeros((n_rays, 3)) if g_color is None else g_color.contiguous()
+        g_scalars = torch.stack([c.new_zeros(n_rays) if gi is None else gi
+                                 for gi in (g_color_var, g_depth, g_depth_var, g_opacity)])
         # fresh gradient buffers every call (never a parameter's own .grad). The kernel writes every
         # sample of every ray, so when the rays tile the packed arrays (what the marcher emits) the
         # buffers need no zero fill; otherwise samples outside every ray must read zero.
-        alloc = torch.empty_like if _tiles(packed_info, s.shape[0]) else torch.zeros_like
-        v_sigmas = alloc(s)
+        alloc = torch.empty_like if _tiles(packed_info, deltas.shape[0]) else torch.zeros_like
+        v_sigmas = alloc(deltas)
         v_rgbs = alloc(c)
         v_svars = alloc(v)
-        if packed_info.shape[0] > 0:
-            bwd(s, c, v, t, deltas, packed_info, depth.detach(), opacity.detach(), trans, weights, n_used, *g,
-                v_sigmas, v_rgbs, v_svars)
+        if n_rays > 0:
+            bwd(c, v, t, deltas, packed_info, scalars, tw, n_used, g_color, g_scalars, v_sigmas, v_rgbs, v_svars)
         return v_sigmas, v_rgbs, v_svars, None, None, None, None
 
 
