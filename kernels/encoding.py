@@ -181,7 +181,6 @@ def _kernels(dtype: torch.dtype, n_features: int):
     import taichi as ti
 
     real = ti.f32 if dtype == torch.float32 else ti.f64
-    arr1 = ti.types.ndarray(dtype=real, ndim=1)
     arr2 = ti.types.ndarray(dtype=real, ndim=2)
     iarr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
     F = n_features
@@ -195,32 +194,34 @@ def _kernels(dtype: torch.dtype, n_features: int):
             h = (ti.cast(vx, ti.u32) * ti.u32(PRIMES[0])) ^ (ti.cast(vy, ti.u32) * ti.u32(PRIMES[1])) ^ (
                 ti.cast(vz, ti.u32) * ti.u32(PRIMES[2])
             )
-            idx = ti.cast(h % ti.cast(size, ti.u32), ti.i32)
+            # hashed levels have size 2**T (a level is dense exactly when its grid fits in 2**T rows),
+            # so the modulo is a mask: an integer division per corner cost ~1/3 of the encode
+            idx = ti.cast(h & ti.cast(size - 1, ti.u32), ti.i32)
         return idx
 
     @ti.func
-    def cell(x: arr2, aabb: arr1, i: ti.i32, res: ti.i32):
+    def cell(u: arr2, i: ti.i32, res: ti.i32):
+        # u: [N, 3] box coordinates already in [0, 1] (normalised once per point, not per level:
+        # three divisions per level and point were ~15 % of the forward)
         p0 = ti.Vector([0, 0, 0])
         fr = ti.Vector([0.0, 0.0, 0.0], dt=real)
         for a in ti.static(range(3)):
-            u = (x[i, a] - aabb[a]) / (aabb[a + 3] - aabb[a])
-            u = ti.min(ti.max(u, 0.0), 1.0)
-            pos = u * res
-            f0 = ti.min(ti.max(ti.floor(pos), 0.0), ti.cast(res - 1, real))
+            pos = u[i, a] * res
+            f0 = ti.min(ti.floor(pos), ti.cast(res - 1, real))
             p0[a] = ti.cast(f0, ti.i32)
             fr[a] = pos - f0
         return p0, fr
 
     @ti.kernel
-    def fwd(x: arr2, table: arr2, aabb: arr1, levels: iarr2, out: arr2):
+    def fwd(u: arr2, table: arr2, levels: iarr2, out: arr2):
         # level-major order: a thread sweeps consecutive (ray-coherent) points within one level, so
         # that level's table rows stay in cache (point-major order measured ~1.9x slower on CPU)
-        for l, i in ti.ndrange(levels.shape[0], x.shape[0]):
+        for l, i in ti.ndrange(levels.shape[0], u.shape[0]):
             res = levels[l, 0]
             size = levels[l, 1]
             off = levels[l, 2]
             dense = levels[l, 3]
-            p0, fr = cell(x, aabb, i, res)
+            p0, fr = cell(u, i, res)
             acc = ti.Vector([0.0] * F, dt=real)
             for c in ti.static(range(8)):
                 cx, cy, cz = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -232,13 +233,13 @@ def _kernels(dtype: torch.dtype, n_features: int):
                 out[i, l * F + f] = acc[f]
 
     @ti.func
-    def scatter(x: arr2, aabb: arr1, levels: iarr2, g_out: arr2, v_table: arr2, i: ti.i32, l: ti.i32,
+    def scatter(u: arr2, levels: iarr2, g_out: arr2, v_table: arr2, i: ti.i32, l: ti.i32,
                 atomic: ti.template()):
         res = levels[l, 0]
         size = levels[l, 1]
         off = levels[l, 2]
         dense = levels[l, 3]
-        p0, fr = cell(x, aabb, i, res)
+        p0, fr = cell(u, i, res)
         g = ti.Vector([0.0] * F, dt=real)
         for f in ti.static(range(F)):
             g[f] = g_out[i, l * F + f]
@@ -253,18 +254,23 @@ def _kernels(dtype: torch.dtype, n_features: int):
                     v_table[row, f] = v_table[row, f] + w * g[f]
 
     @ti.kernel
-    def bwd_atomic(x: arr2, aabb: arr1, levels: iarr2, g_out: arr2, v_table: arr2):
+    def bwd_atomic(u: arr2, levels: iarr2, g_out: arr2, v_table: arr2):
         # GPU form: one thread per (point, level), scatter-add with atomics.
-        for i, l in ti.ndrange(x.shape[0], levels.shape[0]):
-            scatter(x, aabb, levels, g_out, v_table, i, l, True)
+        for i, l in ti.ndrange(u.shape[0], levels.shape[0]):
+            scatter(u, levels, g_out, v_table, i, l, True)
 
     @ti.kernel
-    def bwd_by_level(x: arr2, aabb: arr1, levels: iarr2, g_out: arr2, v_table: arr2):
+    def bwd_by_level(u: arr2, levels: iarr2, g_out: arr2, v_table: arr2):
         # CPU form: one thread per level walks all points. Levels own disjoint table rows, so the
         # plain read-modify-write is race-free and no CAS loop (float atomics on CPU) is paid.
-        for l in range(levels.shape[0]):
-            for i in range(x.shape[0]):
-                scatter(x, aabb, levels, g_out, v_table, i, l, False)
+        # Levels are handed out one at a time, finest (costliest: hashed, cache-missing) first, so
+        # the two threads finish together instead of one taking all the fine levels.
+        n_levels = levels.shape[0]
+        ti.loop_config(block_dim=1)
+        for k in range(n_levels):
+            l = n_levels - 1 - k
+            for i in range(u.shape[0]):
+                scatter(u, levels, g_out, v_table, i, l, False)
 
     return fwd, bwd_atomic, bwd_by_level
 
@@ -275,19 +281,20 @@ class _HashEncode(torch.autograd.Function):
         fwd, _, _ = _kernels(table.dtype, cfg.n_features)
         levels = cfg.level_table(device=x.device)
         out = torch.empty((x.shape[0], cfg.out_dim), dtype=table.dtype, device=x.device)
+        u = _normalise(x.detach(), aabb.detach()).contiguous()  # [N, 3] in [0, 1]
         if x.shape[0] > 0:
-            fwd(x.detach(), table.detach(), aabb.detach(), levels, out)
-        ctx.save_for_backward(x.detach(), aabb.detach(), levels)
+            fwd(u, table.detach(), levels, out)
+        ctx.save_for_backward(u, levels)
         ctx.cfg = cfg
         ctx.table_shape = table.shape
         return out
 
     @staticmethod
     def backward(ctx, g_out):
-        x, aabb, levels = ctx.saved_tensors
+        u, levels = ctx.saved_tensors
         _, bwd_atomic, bwd_by_level = _kernels(g_out.dtype, ctx.cfg.n_features)
         bwd = bwd_atomic if kernel_device().type == "cuda" else bwd_by_level
         v_table = torch.zeros(ctx.table_shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
-        if x.shape[0] > 0:
-            bwd(x, aabb, levels, g_out.contiguous(), v_table)
+        if u.shape[0] > 0:
+            bwd(u, levels, g_out.contiguous(), v_table)
         return None, v_table, None, None
