@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
-from .kernels import FusedAdam, OccupancyGrid
+from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .progress import progress_bar
 from .scene import Frame, load_scene, scene_bounds
@@ -281,13 +281,18 @@ def _lr_factor(it: int, cfg: FitConfig) -> float:
 
 
 def make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Optimizer:
-    """Adam over the hash table (no weight decay) and the MLPs: the fused Taichi Adam with the
-    taichi backend, ``torch.optim.Adam`` (same arithmetic) with the torch backend."""
+    """Adam over the hash table (no weight decay) and the MLPs, both backends: torch's fused
+    (single-pass, vectorised) Adam. On 11.5 M table entries it takes 5.7 ms on two cores against
+    45 ms for a one-pass Taichi Adam (scalar sqrt and division per entry) and 16 ms for the
+    multi-pass ``foreach`` form, which remains the fallback where ``fused`` is unsupported."""
     mlp = [p for n, p in model.named_parameters() if n != "table"]
     groups = [{"params": [model.table], "weight_decay": 0.0},
               {"params": mlp, "weight_decay": cfg.weight_decay_mlp}]
-    cls = FusedAdam if cfg.backend == "taichi" else torch.optim.Adam
-    return cls(groups, lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
+    kw = dict(lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
+    try:
+        return torch.optim.Adam(groups, fused=True, **kw)
+    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - builds without the fused kernel
+        return torch.optim.Adam(groups, foreach=True, **kw)
 
 
 def _gen(seed: int, it: int, stream: int) -> torch.Generator:

@@ -11,14 +11,12 @@ Each op has three faces:
 Taichi is initialised lazily on first kernel use (see :mod:`fastunc.kernels.runtime`).
 """
 
-from .adam import FusedAdam
 from .composite import composite, composite_torch, transmittance_cutoff
 from .encoding import HashGridConfig, hash_encode, hash_encode_torch
 from .march import OccupancyGrid, PackedSamples, march_rays, march_rays_torch, truncate_samples
 from .runtime import init_taichi
 
 __all__ = [
-    "FusedAdam",
     "HashGridConfig",
     "OccupancyGrid",
     "PackedSamples",
