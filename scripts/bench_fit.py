@@ -30,8 +30,8 @@ def _row(name, overrides, args, q):
     from fastunc.fit import FitConfig, fit
     from fastunc.nerf_eval import EvalConfig, evaluate
 
-    cfg = FitConfig(scene=args.scene or "", out=str(Path(args.out) / name), iters=args.iters, every=args.every,
-                    downscale=args.downscale)
+    cfg = FitConfig(scene=args.scene or "", out=str(Path(args.out) / name), iters=args.iters or FitConfig.iters,
+                    every=args.every, downscale=args.downscale)
     for k, v in overrides.items():  # "field.hidden" / "march.step" reach the nested configs
         obj, _, attr = k.rpartition(".")
         setattr(getattr(cfg, obj) if obj else cfg, attr, v)
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", default=None, help="scene folder (default: demo scene)")
     ap.add_argument("--every", type=int, default=1)
     ap.add_argument("--downscale", type=int, default=1)
-    ap.add_argument("--iters", type=int, default=2000)
+    ap.add_argument("--iters", type=int, default=None, help="steps (default: FitConfig's)")
     ap.add_argument("--eval-frames", type=int, default=50)
     ap.add_argument("--ablations", action="store_true", help="also zeta=0 and lambda_depth=0 fits")
     ap.add_argument("--torch-iters", type=int, default=0, help="steps of the torch-backend fit (0: skip)")
