@@ -96,6 +96,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "psnr": float(np.mean(per["psnr"])),
         "depth_mae_m": float(abs_all.mean()) if abs_all.size else float("nan"),
         "depth_rmse_m": float(np.sqrt(np.concatenate(sq_err).mean())) if abs_all.size else float("nan"),
+        # the tail: a mean far above the median means a few pixels (edges, floaters, holes) carry the MAE
+        "depth_median_m": float(np.median(abs_all)) if abs_all.size else float("nan"),
+        "depth_p95_m": float(np.quantile(abs_all, 0.95)) if abs_all.size else float("nan"),
         **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k != "psnr"},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
@@ -125,7 +128,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
 def _cli(args) -> int:
     res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json))
     print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB, depth MAE "
-          f"{100 * res['depth_mae_m']:.2f} cm, RMSE {100 * res['depth_rmse_m']:.2f} cm")
+          f"{100 * res['depth_mae_m']:.2f} cm (median {100 * res['depth_median_m']:.2f}, 95th percentile "
+          f"{100 * res['depth_p95_m']:.2f}), RMSE {100 * res['depth_rmse_m']:.2f} cm")
     print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "
           f"depth {res['ause_depth']:.3f} (random {res['ause_depth_random']:.3f}); Spearman color "
           f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")

@@ -52,6 +52,7 @@ def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
     for k in ("psnr", "depth_mae_m", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random",
               "train_seconds"):
         assert np.isfinite(res[k]), k
+    assert res["depth_median_m"] <= res["depth_p95_m"] and res["depth_median_m"] <= 2 * res["depth_mae_m"]
     assert (out / "eval" / "sparsification_test.png").is_file()
     assert json.loads((out / "eval" / "eval_test.json").read_text())["n_frames"] == 3
 
