@@ -196,7 +196,8 @@ def run_kernel_bench(cfg: KernelBenchConfig, progress=print) -> dict:
         progress(f"encode 2^{s} ...")
         result["encode_by_size"][f"2^{s}"] = bench_encode(1 << s, repeats, gen)
         progress(f"composite 2^{s} ...")
-        result["composite_by_size"][f"2^{s}"] = bench_composite(1 << s, repeats, gen)
+        # a composite call takes milliseconds, where scheduler noise is +-50 %: best of at least 10
+        result["composite_by_size"][f"2^{s}"] = bench_composite(1 << s, max(10, repeats), gen)
     # headline numbers: the largest size measured
     result["encode"] = result["encode_by_size"][f"2^{sizes[-1]}"]
     result["composite"] = result["composite_by_size"][f"2^{sizes[-1]}"]
