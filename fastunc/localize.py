@@ -43,6 +43,7 @@ from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, pred
 
 __all__ = [
     "LocalizeConfig",
+    "query_frames",
     "PnPResult",
     "MODES",
     "select_correspondences",
@@ -330,6 +331,12 @@ def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
     return records
 
 
+def query_frames(cfg: LocalizeConfig, ckpt: dict):
+    """The query frames of ``cfg.split`` at the downscale the checkpoint's net was trained at
+    (the resolution its scene coordinates and intrinsics refer to)."""
+    return load_frames(cfg.scene, cfg.split, cfg.every, int(ckpt["train_config"]["downscale"]))
+
+
 def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
     """Localize the queries of ``cfg.split``; writes the outputs listed in the module docstring.
 
@@ -347,7 +354,7 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
     if cfg.mode != "all" and not net.evidential:
         raise ValueError(f"{cfg.run}: mode {cfg.mode!r} needs the evidential head; this is an L1 SCRNet (use --mode all)")
     if frames is None:
-        frames = load_frames(cfg.scene, cfg.split, cfg.every, int(ckpt["train_config"]["downscale"]))
+        frames = query_frames(cfg, ckpt)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / f"localize-{cfg.split}-{cfg.mode}"
     out.mkdir(parents=True, exist_ok=True)
     recs = localize_frames(net, ckpt, frames, cfg)

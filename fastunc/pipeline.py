@@ -274,12 +274,11 @@ def _stage_control(tc, run: Path) -> dict:
 
 
 def _stage_localize(lcs: dict, run: Path) -> dict:
-    from .localize import run_localize
-    from .scr_train import load_checkpoint, load_frames
+    from .localize import query_frames, run_localize
+    from .scr_train import load_checkpoint
 
     first = next(iter(lcs.values()))
-    _, ck = load_checkpoint(first.run)
-    frames = load_frames(first.scene, first.split, first.every, int(ck["train_config"]["downscale"]))
+    frames = query_frames(first, load_checkpoint(first.run)[1])
     return {name: run_localize(lc, frames=frames)["summary"] for name, lc in lcs.items()}
 
 

@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.localize import LocalizeConfig, run_localize
+from fastunc.localize import LocalizeConfig, query_frames, run_localize
 from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, run_demo, run_pipeline, stage_configs
-from fastunc.scr_train import load_checkpoint, load_frames, run_train
+from fastunc.scr_train import load_checkpoint, run_train
 from fastunc.select import run_select
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
@@ -188,7 +188,8 @@ class Reproduction:
 
     def frames(self, lc: LocalizeConfig):
         if self._frames is None:
-            self._frames = load_frames(lc.scene, lc.split, lc.every, int(self.cfg.downscale))
+            # every net here trains at the base E-SCRNet's downscale: load the queries once, at it
+            self._frames = query_frames(lc, load_checkpoint(self.base / "scr")[1])
         return self._frames
 
     def localize(self, run: Path, name: str, mode: str) -> dict:
