@@ -592,7 +592,7 @@ def register_cli(sub) -> None:
     _common(p)
     p.set_defaults(func=_pipeline_cli)
 
-    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 10 minutes on 2 cores)",
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 5 minutes on 2 cores)",
                        description="Generate the demo scene into OUT/scene (if absent), run the pipeline on it "
                        "and print the result table.")
     d.add_argument("--out", default="runs/demo", help="run folder (default %(default)s)")
