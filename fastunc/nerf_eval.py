@@ -55,7 +55,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     per = {k: [] for k in ("psnr", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
     pool = {k: [] for k in ("ce", "cv", "de", "dv")}
-    abs_err, sq_err = [], []
+    abs_err = []
     out_dir = Path(cfg.run) / "eval"
     t0 = time.perf_counter()
     for i, f in enumerate(progress_bar(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
@@ -74,7 +74,6 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         de = ((r["depth"].ravel() - f.depth.ravel()) ** 2)[valid]
         dv = r["depth_var"].ravel()[valid]
         abs_err.append(np.sqrt(de))
-        sq_err.append(de)
         if de.size:
             a = ause(de, dv, cfg.ause_steps)
             per["ause_depth"].append(a["ause"])
@@ -94,11 +93,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     res = {
         "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
         "psnr": float(np.mean(per["psnr"])),
-        "depth_mae_m": float(abs_all.mean()) if abs_all.size else float("nan"),
-        "depth_rmse_m": float(np.sqrt(np.concatenate(sq_err).mean())) if abs_all.size else float("nan"),
         # the tail: a mean far above the median means a few pixels (edges, floaters, holes) carry the MAE
-        "depth_median_m": float(np.median(abs_all)) if abs_all.size else float("nan"),
-        "depth_p95_m": float(np.quantile(abs_all, 0.95)) if abs_all.size else float("nan"),
+        **({"depth_mae_m": float(abs_all.mean()), "depth_rmse_m": float(np.sqrt((abs_all ** 2).mean())),
+            "depth_median_m": float(np.median(abs_all)), "depth_p95_m": float(np.quantile(abs_all, 0.95))}
+           if abs_all.size else dict.fromkeys(("depth_mae_m", "depth_rmse_m", "depth_median_m", "depth_p95_m"),
+                                              float("nan"))),
         **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k != "psnr"},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
