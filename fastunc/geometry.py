@@ -32,6 +32,8 @@ __all__ = [
     "project",
     "transform_points",
     "invert_pose",
+    "rigid_fit",
+    "rigid_fit_batched",
     "scale_intrinsics",
     "quat_to_rotmat",
     "rotmat_to_quat",
@@ -230,6 +232,102 @@ def invert_pose(T) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
     out[..., 3, 3] = 1.0
     return out
+
+
+def rigid_fit_batched(src_BN3, dst_BN3, weights_BN=None, *, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid transforms (Kabsch/Umeyama without scale), many problems at once.
+
+    For each batch entry, ``T = [[R, t], [0, 1]]`` minimises ``sum_n w_n ||R src_n + t - dst_n||^2``
+    over proper rotations (``det R = +1``, the reflection case corrected as in Umeyama 1991):
+    ``H = sum_n w_n (src_n - mu_src)(dst_n - mu_dst)^T = U S V^T``, ``R = V diag(1, 1, d) U^T`` with
+    ``d = sign(det(V U^T))``, ``t = mu_dst - R mu_src`` (weighted means).  No validation: this is the
+    inner loop of RANSAC (:func:`fastunc.localize.ransac_kabsch`); :func:`rigid_fit` is the checked
+    single-problem front end.
+
+    Args:
+        src_BN3: [..., N, 3] source points (e.g. camera frame).
+        dst_BN3: [..., N, 3] destination points (e.g. world frame), same shape.
+        weights_BN: [..., N] non-negative weights, or ``None`` (all 1).
+        tol: a problem is degenerate when the second singular value of ``H`` is at most ``tol``
+            times ``sqrt(var_src * var_dst)`` (weighted point spreads): (nearly) collinear or
+            coincident points on either side leave the rotation about their line undetermined.
+
+    Returns:
+        T: [..., 4, 4] float64 transforms mapping src to dst (garbage where not ``ok``).
+        ok: [...] bool, ``False`` for degenerate problems (or zero total weight).
+    """
+    src = np.asarray(src_BN3, dtype=np.float64)
+    dst = np.asarray(dst_BN3, dtype=np.float64)
+    w = np.ones(src.shape[:-1]) if weights_BN is None else np.asarray(weights_BN, dtype=np.float64)
+    wsum = w.sum(-1)
+    wn = w / np.where(wsum > 0, wsum, 1.0)[..., None]
+    mu_s = np.einsum("...n,...nk->...k", wn, src)
+    mu_d = np.einsum("...n,...nk->...k", wn, dst)
+    cs, cd = src - mu_s[..., None, :], dst - mu_d[..., None, :]
+    Hm = np.einsum("...n,...ni,...nj->...ij", wn, cs, cd)
+    U, S, Vt = np.linalg.svd(Hm)
+    d = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    V = np.swapaxes(Vt, -1, -2)
+    V[..., :, 2] *= d[..., None]
+    R = V @ np.swapaxes(U, -1, -2)
+    T = np.zeros(src.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = mu_d - np.einsum("...ij,...j->...i", R, mu_s)
+    T[..., 3, 3] = 1.0
+    var_s = np.einsum("...n,...nk,...nk->...", wn, cs, cs)
+    var_d = np.einsum("...n,...nk,...nk->...", wn, cd, cd)
+    # an absolute floor on the spreads (relative to the coordinates' magnitude) catches coincident
+    # points, whose centred coordinates are pure rounding noise
+    extent = 1.0 + np.maximum(np.abs(src).max((-2, -1)), np.abs(dst).max((-2, -1)))
+    spread = np.sqrt(var_s * var_d)
+    ok = (wsum > 0) & (spread > (1e-9 * extent) ** 2) & (S[..., 1] > tol * spread) & np.isfinite(T).all((-2, -1))
+    return T, ok
+
+
+def rigid_fit(src_N3, dst_N3, weights=None, *, tol: float = 1e-6) -> np.ndarray:
+    """Rigid transform (rotation + translation, no scale) best mapping ``src_N3`` onto ``dst_N3``.
+
+    Minimises ``sum_n w_n ||R src_n + t - dst_n||^2`` over proper rotations (``det R = +1``; a
+    mirrored point set gets the best rotation, never a reflection): the math of
+    :func:`rigid_fit_batched`.  E.g. camera-frame points to their world positions give the
+    camera-to-world pose.
+
+    Args:
+        src_N3: [N, 3] source points, N >= 3.
+        dst_N3: [N, 3] destination points (same N).
+        weights: [N] non-negative finite weights with a positive sum, or ``None`` (all 1).
+        tol: degeneracy tolerance (see :func:`rigid_fit_batched`).
+
+    Returns:
+        [4, 4] float64 ``T`` with ``dst ~ T[:3, :3] @ src + T[:3, 3]``.
+
+    Raises:
+        ValueError: wrong shapes, fewer than 3 points, non-finite values, bad weights, or
+            degenerate input ((nearly) collinear or coincident points).
+    """
+    src = np.asarray(src_N3, dtype=np.float64)
+    dst = np.asarray(dst_N3, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError(f"rigid_fit: src_N3 must be [N, 3], got shape {src.shape}")
+    if dst.shape != src.shape:
+        raise ValueError(f"rigid_fit: dst_N3 must have the shape of src_N3 {src.shape}, got {dst.shape}")
+    if len(src) < 3:
+        raise ValueError(f"rigid_fit: need at least 3 point pairs, got {len(src)}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise ValueError("rigid_fit: src_N3/dst_N3 contain NaN or inf")
+    w = None
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (len(src),):
+            raise ValueError(f"rigid_fit: weights must be [{len(src)}], got shape {w.shape}")
+        if not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+            raise ValueError("rigid_fit: weights must be finite, non-negative, with a positive sum")
+        w = w[None]
+    T, ok = rigid_fit_batched(src[None], dst[None], w, tol=tol)
+    if not ok[0]:
+        raise ValueError("rigid_fit: degenerate input: the (weighted) points of src_N3 or dst_N3 are collinear "
+                         "or coincident, so the rotation is not determined")
+    return T[0]
 
 
 def scale_intrinsics(K, factor: float) -> np.ndarray:

@@ -184,3 +184,100 @@ def test_pose_errors():
     r2 = g.rotation_error_deg(np.stack([delta @ T, T]), np.stack([T, T]))
     np.testing.assert_allclose(r2, [1e-5, 0.0], atol=1e-9)
     np.testing.assert_allclose(g.invert_pose(T) @ T, np.eye(4), atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
+# rigid fit (Kabsch / Umeyama without scale)
+
+
+def test_rigid_fit_recovers_known_transform_exactly_and_under_noise():
+    rng = np.random.default_rng()  # fresh inputs every run: the fit is exact for any of them
+    for _ in range(5):
+        T = random_pose(rng)
+        src = rng.normal(size=(int(rng.integers(3, 50)), 3))
+        dst = g.transform_points(T, src)
+        est = g.rigid_fit(src, dst)
+        np.testing.assert_allclose(est, T, atol=1e-9)
+        assert np.isclose(np.linalg.det(est[:3, :3]), 1.0)
+    # 1 mm noise on 500 points: the estimate is within a fraction of a mm / of a milli-degree
+    T = random_pose(rng)
+    src = rng.uniform(-2, 2, size=(500, 3))
+    dst = g.transform_points(T, src) + rng.normal(scale=1e-3, size=(500, 3))
+    r_err, t_err = g.pose_errors(g.rigid_fit(src, dst), T)
+    assert t_err < 5e-4 and r_err < 0.01
+
+
+def test_rigid_fit_weights_select_the_weighted_points():
+    rng = np.random.default_rng()
+    T1, T2 = random_pose(rng), random_pose(rng)
+    src = rng.normal(size=(40, 3))
+    dst = np.concatenate([g.transform_points(T1, src[:20]), g.transform_points(T2, src[20:])])
+    w = np.r_[np.ones(20), np.zeros(20)]
+    np.testing.assert_allclose(g.rigid_fit(src, dst, w), T1, atol=1e-9)  # zero weight: ignored
+    np.testing.assert_allclose(g.rigid_fit(src, dst, 1 - w), T2, atol=1e-9)
+    # integer weights are repetitions: weight 3 on a point == that point three times
+    w = rng.integers(1, 4, size=40).astype(float)
+    np.testing.assert_allclose(g.rigid_fit(src, dst, w), g.rigid_fit(np.repeat(src, w.astype(int), 0),
+                                                                    np.repeat(dst, w.astype(int), 0)), atol=1e-9)
+
+
+def test_rigid_fit_reflection_gives_the_best_proper_rotation():
+    rng = np.random.default_rng()
+    # planar points mirrored in x: a 180° turn about y maps them exactly, and that is what comes out
+    src = np.c_[rng.normal(size=(10, 2)), np.zeros(10)]
+    dst = src * [-1.0, 1.0, 1.0]
+    T = g.rigid_fit(src, dst)
+    assert np.isclose(np.linalg.det(T[:3, :3]), 1.0)
+    np.testing.assert_allclose(g.transform_points(T, src), dst, atol=1e-9)
+    # a mirrored 3-D cloud has no exact rotation: the fit is a rotation and no small turn improves it
+    src = rng.normal(size=(30, 3)) * [3.0, 2.0, 1.0]
+    dst = src * [1.0, 1.0, -1.0]
+    T = g.rigid_fit(src, dst)
+    assert np.isclose(np.linalg.det(T[:3, :3]), 1.0) and g.orthonormality_error(T[:3, :3]) < 1e-12
+
+    def cost(M):
+        return float(((g.transform_points(M, src) - dst) ** 2).sum())
+
+    for _ in range(20):  # turns of ~0.5° about random axes through the centroid
+        d = np.eye(4)
+        d[:3, :3] = g.quat_to_rotmat(np.r_[rng.normal(scale=0.005, size=3), 1.0])
+        c = dst.mean(0)
+        d[:3, 3] = c - d[:3, :3] @ c
+        assert cost(d @ T) >= cost(T) - 1e-9
+
+
+def test_rigid_fit_degenerate_and_bad_input():
+    rng = np.random.default_rng()
+    line = np.outer(rng.normal(size=6), rng.normal(size=3)) + rng.normal(size=3)  # collinear
+    T = random_pose(rng)
+    with pytest.raises(ValueError, match="degenerate"):
+        g.rigid_fit(line, g.transform_points(T, line))
+    with pytest.raises(ValueError, match="degenerate"):
+        g.rigid_fit(np.ones((4, 3)), rng.normal(size=(4, 3)))  # coincident source points
+    pts = rng.normal(size=(5, 3))
+    with pytest.raises(ValueError, match="degenerate"):  # only two points carry weight
+        g.rigid_fit(pts, pts, [1.0, 1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="at least 3"):
+        g.rigid_fit(pts[:2], pts[:2])
+    with pytest.raises(ValueError, match="src_N3"):
+        g.rigid_fit(pts[:, :2], pts[:, :2])
+    with pytest.raises(ValueError, match="dst_N3"):
+        g.rigid_fit(pts, pts[:4])
+    with pytest.raises(ValueError, match="NaN"):
+        g.rigid_fit(np.where(np.eye(5, 3) > 0, np.nan, pts), pts)
+    with pytest.raises(ValueError, match="weights"):
+        g.rigid_fit(pts, pts, -np.ones(5))
+    with pytest.raises(ValueError, match="weights"):
+        g.rigid_fit(pts, pts, np.ones(4))
+
+
+def test_rigid_fit_batched_matches_single_fits_and_flags_degenerate():
+    rng = np.random.default_rng()
+    src = rng.normal(size=(7, 3, 3))
+    src[2] = np.outer([0.0, 1.0, 2.0], rng.normal(size=3))  # a collinear triplet
+    Ts = np.stack([random_pose(rng) for _ in range(7)])
+    dst = np.einsum("bij,bnj->bni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
+    T, ok = g.rigid_fit_batched(src, dst)
+    assert T.shape == (7, 4, 4) and ok.shape == (7,)
+    assert list(ok) == [True, True, False, True, True, True, True]
+    np.testing.assert_allclose(T[ok], Ts[ok], atol=1e-9)
