@@ -8,8 +8,17 @@ correspondence has an epistemic uncertainty ``β / (ν (α − 1))`` (mean over 
 * ``uncertain``: the other ``1 − keep`` (the paper's control experiment, Table V),
 * ``all``: every cell (the only mode for the plain SCRNet baseline).
 
-Pose: OpenCV ``solvePnPRansac`` with AP3P minimal hypotheses, then Levenberg–Marquardt
-refinement (``solvePnPRefineLM``) on the inliers, re-scored and refined once more.
+Pose (``solver``):
+
+* ``pnp`` (RGB queries, the paper's and the default): OpenCV ``solvePnPRansac`` with AP3P minimal
+  hypotheses, then Levenberg–Marquardt refinement (``solvePnPRefineLM``) on the inliers, re-scored
+  and refined once more (:func:`ransac_pnp`).
+* ``kabsch`` (RGB-D queries, ``--rgbd``; beyond the paper): the query's depth is back-projected at
+  the same cell centres (camera frame), and RANSAC over 3-point rigid fits
+  (:func:`fastunc.geometry.rigid_fit_batched`) between those points and the predicted world
+  coordinates finds the camera-to-world pose directly; inliers are within ``inlier_m`` metres; a
+  Kabsch fit on all inliers is re-scored and refitted once more (:func:`ransac_kabsch`). Cells with
+  invalid query depth (0) drop out.
 Errors (DESIGN.md): rotation error = angle of ``R_est R_gtᵀ``; translation error = distance of
 camera centres (:func:`fastunc.geometry.pose_errors`).
 
@@ -35,7 +44,7 @@ import cv2
 import numpy as np
 import torch
 
-from .geometry import invert_pose, pose_errors
+from .geometry import backproject, invert_pose, pose_errors, rigid_fit_batched
 from .io import atomic_write_json, atomic_write_png, atomic_write_text
 from .poses import write_poses
 from .progress import progress_bar
@@ -48,6 +57,8 @@ __all__ = [
     "MODES",
     "select_correspondences",
     "ransac_pnp",
+    "SOLVERS",
+    "ransac_kabsch",
     "summarize_errors",
     "plot_cdf",
     "plot_trajectory",
@@ -58,6 +69,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MODES = ("confident", "all", "uncertain")
+#: Pose solvers: RANSAC-PnP on RGB queries, RANSAC-Kabsch on RGB-D queries.
+SOLVERS = ("pnp", "kabsch")
 #: Accuracy thresholds reported: (cm, degrees).
 THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
 
@@ -68,12 +81,14 @@ class LocalizeConfig:
 
     run: str  # SCR run folder or checkpoint
     scene: str  # scene folder
-    out: str = ""  # output folder ("" = RUN/localize-SPLIT-MODE)
+    out: str = ""  # output folder ("" = RUN/localize-SPLIT-MODE, with "-rgbd" appended for solver kabsch)
     split: str = "test"  # queries
     every: int = 1  # every K-th query frame
     keep: float = 0.6  # fraction of correspondences kept in mode "confident"
     mode: str = "confident"  # confident | all | uncertain
-    reproj_px: float = 5.0  # RANSAC inlier threshold, pixels (of the net's input image)
+    solver: str = "pnp"  # pnp (RGB queries) | kabsch (RGB-D queries: rigid fit to the query's depth)
+    reproj_px: float = 5.0  # RANSAC inlier threshold, pixels (of the net's input image), solver pnp
+    inlier_m: float = 0.1  # RANSAC inlier threshold, metres (3-D distance), solver kabsch
     iterations: int = 1000  # max RANSAC iterations
     confidence: float = 0.999  # RANSAC early-stop confidence
     min_inliers: int = 10  # fewer inliers: the frame counts as not localized
@@ -86,13 +101,16 @@ class LocalizeConfig:
             raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
         if not 0.0 < self.keep <= 1.0:
             raise ValueError(f"keep: expected a fraction in (0, 1], got {self.keep}")
-        if self.reproj_px <= 0 or self.iterations < 1:
-            raise ValueError(f"reproj_px/iterations must be positive, got {self.reproj_px}/{self.iterations}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {SOLVERS}, got {self.solver!r}")
+        if self.reproj_px <= 0 or self.inlier_m <= 0 or self.iterations < 1:
+            raise ValueError(f"reproj_px/inlier_m/iterations must be positive, got "
+                             f"{self.reproj_px}/{self.inlier_m}/{self.iterations}")
 
 
 @dataclass
 class PnPResult:
-    """RANSAC-PnP outcome. ``c2w`` [4, 4] (identity if not ``ok``), ``inliers`` [N] bool."""
+    """RANSAC pose outcome (either solver). ``c2w`` [4, 4] (identity if not ``ok``), ``inliers`` [N] bool."""
 
     ok: bool
     c2w: np.ndarray
@@ -170,6 +188,99 @@ def ransac_pnp(pts2d_N2: np.ndarray, pts3d_N3: np.ndarray, K: np.ndarray, *, rep
     w2c[:3, :3] = cv2.Rodrigues(rvec)[0]
     w2c[:3, 3] = tvec.ravel()
     return PnPResult(bool(inliers.sum() >= min_inliers), invert_pose(w2c), inliers, seconds)
+
+
+def _distinct_triplets(rng: np.random.Generator, n: int, b: int) -> np.ndarray:
+    """[b, 3] int: ``b`` uniformly drawn triplets of distinct indices in ``[0, n)``, ``n >= 3``."""
+    i = rng.integers(0, n, b)
+    j = rng.integers(0, n - 1, b)
+    j += j >= i
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    k = rng.integers(0, n - 2, b)
+    k += k >= lo
+    k += k >= hi
+    return np.stack([i, j, k], 1)
+
+
+def _ransac_iterations(inlier_frac: float, confidence: float, sample: int, cap: int) -> int:
+    """Hypotheses needed to draw one all-inlier ``sample`` with probability ``confidence``."""
+    p_good = inlier_frac ** sample
+    if p_good >= 1.0:
+        return 1
+    if p_good <= 0.0:
+        return cap
+    return min(cap, int(math.ceil(math.log(1.0 - confidence) / math.log(1.0 - p_good))))
+
+
+def ransac_kabsch(cam_N3: np.ndarray, world_N3: np.ndarray, *, inlier_m: float = 0.1, iterations: int = 1000,
+                  confidence: float = 0.999, min_inliers: int = 10, seed: int = 0, batch: int = 64) -> PnPResult:
+    """Camera-to-world pose from 3D–3D correspondences: 3-point rigid-fit RANSAC + Kabsch refinement.
+
+    Hypotheses are drawn ``batch`` at a time (vectorised fits and scoring) until the best one's
+    inlier fraction ``w`` says enough were drawn (``log(1 − confidence) / log(1 − w³)``, at most
+    ``iterations``). The best hypothesis's inliers (``||R p_cam + t − p_world|| < inlier_m``) are
+    refitted with Kabsch, re-scored and refitted once more.
+
+    Args:
+        cam_N3: [N, 3] camera-frame points (OpenCV axes, m), e.g. the query's back-projected depth
+            (:func:`fastunc.geometry.backproject`); NaN rows (invalid depth) are ignored.
+        world_N3: [N, 3] world points (m) of the same cells, e.g. predicted scene coordinates.
+        inlier_m: inlier threshold (3-D distance, m).
+        iterations, confidence: RANSAC limits.
+        min_inliers: fewer inliers → ``ok = False``.
+        seed: seed of the hypothesis sampler (numpy).
+        batch: hypotheses fitted and scored at once.
+
+    Returns:
+        :class:`PnPResult` (``c2w`` maps ``cam_N3`` onto ``world_N3``).
+    """
+    pc = np.asarray(cam_N3, np.float64).reshape(-1, 3)
+    pw = np.asarray(world_N3, np.float64).reshape(-1, 3)
+    if len(pc) != len(pw):
+        raise ValueError(f"ransac_kabsch: {len(pc)} camera points (cam_N3) but {len(pw)} world points (world_N3)")
+    if inlier_m <= 0 or iterations < 1 or batch < 1:
+        raise ValueError(f"ransac_kabsch: inlier_m/iterations/batch must be positive, got {inlier_m}/{iterations}/{batch}")
+    t0 = time.perf_counter()
+    none = PnPResult(False, np.eye(4), np.zeros(len(pc), bool), 0.0)
+    idx = np.flatnonzero(np.isfinite(pc).all(1) & np.isfinite(pw).all(1))
+    n = len(idx)
+    if n < max(3, min_inliers):
+        none.seconds = time.perf_counter() - t0
+        return none
+    c, w = pc[idx], pw[idx]
+    thr2 = float(inlier_m) ** 2
+
+    def inliers_of(T_B44):  # [B, n] bool
+        res = c @ np.swapaxes(T_B44[:, :3, :3], -1, -2) + T_B44[:, None, :3, 3] - w
+        return np.einsum("bnk,bnk->bn", res, res) < thr2
+
+    rng = np.random.default_rng(seed)
+    best_T, best_n, drawn, needed = None, 0, 0, int(iterations)
+    while drawn < needed:
+        b = min(batch, needed - drawn)
+        tri = _distinct_triplets(rng, n, b)
+        T, ok = rigid_fit_batched(c[tri], w[tri])
+        counts = np.where(ok, inliers_of(T).sum(1), -1)
+        j = int(np.argmax(counts))
+        if counts[j] > best_n:
+            best_T, best_n = T[j], int(counts[j])
+            needed = _ransac_iterations(best_n / n, confidence, 3, int(iterations))
+        drawn += b
+    if best_T is None or best_n < max(3, min_inliers):
+        none.seconds = time.perf_counter() - t0
+        return none
+    T, good = best_T, inliers_of(best_T[None])[0]
+    for _ in range(2):  # refit on the inliers, re-score, refit again
+        T_new, ok = rigid_fit_batched(c[good][None], w[good][None])
+        if not ok[0]:
+            break
+        good_new = inliers_of(T_new)[0]
+        if good_new.sum() < min_inliers:
+            break
+        T, good = T_new[0], good_new
+    inliers = np.zeros(len(pc), bool)
+    inliers[idx[good]] = True
+    return PnPResult(bool(good.sum() >= min_inliers), T, inliers, time.perf_counter() - t0)
 
 
 def summarize_errors(t_err_m: np.ndarray, r_err_deg: np.ndarray) -> dict[str, float]:
@@ -302,19 +413,27 @@ def _imwrite(path: str | Path, img_bgr: np.ndarray) -> Path:
 def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
     """Localize each frame; returns one record per frame (errors, pose, counts, timings)."""
     records = []
-    for fr in progress_bar(frames, desc=f"localize ({cfg.mode})", unit="query"):
+    for fr in progress_bar(frames, desc=f"localize ({cfg.mode}, {cfg.solver})", unit="query"):
         t0 = time.perf_counter()
         pred = predict_frame(net, fr.rgb, ckpt["center"])
         t_net = time.perf_counter() - t0
+        h, w = pred["coords"].shape[:2]
         coords_N3 = pred["coords"].reshape(-1, 3)
         pix_N2 = pred["pixels"].reshape(-1, 2)
         unc_N = pred["epistemic"].mean(-1).ravel() if "epistemic" in pred else None
         sel = select_correspondences(unc_N, cfg.keep, cfg.mode)
-        res = ransac_pnp(pix_N2[sel], coords_N3[sel], fr.K, reproj_px=cfg.reproj_px, iterations=cfg.iterations,
-                         confidence=cfg.confidence, min_inliers=cfg.min_inliers, seed=cfg.seed)
+        if cfg.solver == "kabsch":
+            # the query's depth at the cell centres (pixel 8i + 4 has centre 8i + 4.5, as in pred["pixels"])
+            cam_N3 = backproject(fr.depth, fr.K)[STRIDE // 2::STRIDE, STRIDE // 2::STRIDE][:h, :w].reshape(-1, 3)[sel]
+            n_corr = int(np.isfinite(cam_N3).all(1).sum())  # cells with valid query depth
+            res = ransac_kabsch(cam_N3, coords_N3[sel], inlier_m=cfg.inlier_m, iterations=cfg.iterations,
+                                confidence=cfg.confidence, min_inliers=cfg.min_inliers, seed=cfg.seed)
+        else:
+            n_corr = int(len(coords_N3[sel]))
+            res = ransac_pnp(pix_N2[sel], coords_N3[sel], fr.K, reproj_px=cfg.reproj_px, iterations=cfg.iterations,
+                             confidence=cfg.confidence, min_inliers=cfg.min_inliers, seed=cfg.seed)
         t_total = time.perf_counter() - t0
         gt = frame_targets(fr, np.zeros(3))
-        h, w = pred["coords"].shape[:2]
         gt_cells = gt.coords[STRIDE // 2::STRIDE, STRIDE // 2::STRIDE][:h, :w]
         valid = np.isfinite(gt_cells).all(-1)
         l1 = float(np.abs(pred["coords"] - gt_cells)[valid].sum(-1).mean()) if valid.any() else float("nan")
@@ -324,7 +443,7 @@ def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
             r_err, t_err = math.inf, math.inf
         records.append({
             "name": fr.name, "ok": res.ok, "t_err_m": t_err, "r_err_deg": r_err,
-            "n_corr": int(len(coords_N3[sel])), "n_inliers": int(res.inliers.sum()),
+            "n_corr": n_corr, "n_inliers": int(res.inliers.sum()),
             "coord_l1_m": l1, "net_s": t_net, "ransac_s": res.seconds, "total_s": t_total,
             "c2w_est": res.c2w, "c2w_gt": np.asarray(fr.c2w, np.float64),
         })
@@ -355,7 +474,8 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
         raise ValueError(f"{cfg.run}: mode {cfg.mode!r} needs the evidential head; this is an L1 SCRNet (use --mode all)")
     if frames is None:
         frames = query_frames(cfg, ckpt)
-    out = Path(cfg.out) if cfg.out else Path(cfg.run) / f"localize-{cfg.split}-{cfg.mode}"
+    rgbd = "-rgbd" if cfg.solver == "kabsch" else ""
+    out = Path(cfg.out) if cfg.out else Path(cfg.run) / f"localize-{cfg.split}-{cfg.mode}{rgbd}"
     out.mkdir(parents=True, exist_ok=True)
     recs = localize_frames(net, ckpt, frames, cfg)
 
@@ -372,7 +492,7 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
         "mean_correspondences": float(np.mean([r["n_corr"] for r in recs])),
         "mean_inliers": float(np.mean([r["n_inliers"] for r in recs])),
     })
-    report = {"config": asdict(cfg), "checkpoint_step": int(ckpt["step"]),
+    report = {"config": asdict(cfg), "solver": cfg.solver, "checkpoint_step": int(ckpt["step"]),
               "loss": ckpt["train_config"]["loss"], "summary": summary,
               "frames": [{k: v for k, v in r.items() if not k.startswith("c2w")} for r in recs]}
     if ok.any():
@@ -390,8 +510,8 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
         plot_trajectory(out / "trajectory.png", np.stack([r["c2w_gt"] for r in recs]),
                         np.stack([r["c2w_est"] for r in recs]), ok)
     report["curves"] = (t_err, r_err)
-    log.info("localize %s: median %.1f cm / %.2f°, %.1f %% under 5 cm/5°, RANSAC %.1f ms → %s", cfg.mode,
-             summary["median_t_cm"], summary["median_r_deg"], summary["acc_5cm_5deg"], summary["ransac_ms_mean"], out)
+    log.info("localize %s (%s): median %.1f cm / %.2f°, %.1f %% under 5 cm/5°, RANSAC %.1f ms → %s", cfg.mode,
+             cfg.solver, summary["median_t_cm"], summary["median_r_deg"], summary["acc_5cm_5deg"], summary["ransac_ms_mean"], out)
     return report
 
 
@@ -402,7 +522,10 @@ def _report_md(cfg: LocalizeConfig, report: dict) -> str:
         "",
         f"- checkpoint: `{cfg.run}` ({report['loss']} loss, step {report['checkpoint_step']})",
         f"- mode: **{cfg.mode}**" + (f" (keep {cfg.keep:.0%})" if cfg.mode != "all" else ""),
-        f"- RANSAC: AP3P + LM refinement, threshold {cfg.reproj_px:g} px, ≤ {cfg.iterations} iterations",
+        (f"- RANSAC (solver `kabsch`, RGB-D query): 3-point rigid fits + Kabsch refinement, threshold "
+         f"{100 * cfg.inlier_m:g} cm, ≤ {cfg.iterations} iterations" if cfg.solver == "kabsch" else
+         f"- RANSAC (solver `pnp`, RGB query): AP3P + LM refinement, threshold {cfg.reproj_px:g} px, "
+         f"≤ {cfg.iterations} iterations"),
         f"- queries: {s['n_queries']} ({s['n_failed']} not localized)",
         "",
         "| metric | value |",
@@ -426,6 +549,7 @@ def _report_md(cfg: LocalizeConfig, report: dict) -> str:
 def _localize_cmd(args: argparse.Namespace) -> int:
     run_localize(LocalizeConfig(run=args.run, scene=args.scene, out=args.out or "", split=args.split,
                                 every=args.every, keep=args.keep, mode=args.mode, reproj_px=args.reproj_px,
+                                solver="kabsch" if args.rgbd else "pnp", inlier_m=args.inlier_m,
                                 iterations=args.iterations, seed=args.seed, threads=args.threads,
                                 plots=not args.no_plots))
     return 0
@@ -434,17 +558,23 @@ def _localize_cmd(args: argparse.Namespace) -> int:
 def register_cli(subparsers) -> None:
     """``fastunc localize SCR_RUN SCENE``."""
     d = LocalizeConfig(run="", scene="")
-    p = subparsers.add_parser("localize", help="RANSAC-PnP localization of query frames with an SCR run")
+    p = subparsers.add_parser("localize", help="RANSAC-PnP (or, --rgbd, RANSAC-Kabsch) localization of query "
+                                               "frames with an SCR run")
     p.add_argument("run", metavar="SCR_RUN", help="SCR run folder or checkpoint")
     p.add_argument("scene", metavar="SCENE", help="scene folder")
     p.add_argument("--split", default=d.split)
     p.add_argument("--every", type=int, default=d.every)
     p.add_argument("--keep", type=float, default=d.keep, help="fraction kept in mode confident (default %(default)s)")
     p.add_argument("--mode", choices=MODES, default=d.mode)
-    p.add_argument("--reproj-px", type=float, default=d.reproj_px, help="RANSAC inlier threshold (px)")
+    p.add_argument("--reproj-px", type=float, default=d.reproj_px, help="RANSAC-PnP inlier threshold (px)")
+    p.add_argument("--rgbd", action="store_true",
+                   help="RGB-D queries: RANSAC rigid fit (Kabsch) of the predicted scene coordinates to the query's "
+                        "back-projected depth instead of PnP")
+    p.add_argument("--inlier-m", type=float, default=d.inlier_m,
+                   help="RANSAC-Kabsch inlier threshold (m) with --rgbd (default %(default)s)")
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=d.threads)
-    p.add_argument("--out", help="output folder (default SCR_RUN/localize-SPLIT-MODE)")
+    p.add_argument("--out", help="output folder (default SCR_RUN/localize-SPLIT-MODE, + -rgbd with --rgbd)")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=_localize_cmd)
