@@ -20,6 +20,7 @@ Every file is written atomically (:mod:`fastunc.io`); ``--resume`` continues a r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -74,7 +75,7 @@ class TrainConfig:
     out: str = "runs/scr"  # run folder
     split: str = "train"  # split of the scene to train on
     every: int = 4  # use every K-th frame of the split
-    downscale: int = 2  # image downscale factor (2: 640×480 → 320×240)
+    downscale: int = 0  # image downscale factor (2: 640×480 → 320×240); 0 = auto, images ~320 px wide
     extra: list[str] = field(default_factory=list)  # render folders or `fastunc select` files of views to add
     loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
     lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
@@ -92,6 +93,16 @@ class TrainConfig:
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
+    view_geometry: str = "tsdf"  # coordinates of rendered views: "tsdf" (real depth fused, ray-cast) or "render"
+    tsdf_voxel: float = 0.0  # TSDF voxel (m); 0 = longest side of the scene box / 256, at least 1 cm
+    tsdf_agree_m: float = 0.05  # with "tsdf": pixels whose render depth is further than this from the TSDF's are ignored
+    real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
+    l1_warmup: float = 0.0  # evidential head: fraction of the steps trained with the L1 loss on γ first
+    eval_split: str = "test"  # learning curve: split scored every eval_every steps ("" = none)
+    eval_every: int = 0  # steps between learning-curve points (0 = steps / 10)
+    eval_frames: int = 20  # evenly spaced frames of eval_split per point
+    compile: bool = False  # torch.compile the net (pays on large images: start-up ~25 s)
+    precision: str = "auto"  # "fp32", "bf16" (autocast) or "auto" (bf16 where the CPU has AVX512-BF16/AMX)
     init: str = ""  # checkpoint to finetune from ("" = train from scratch)
     resume: bool = False  # continue RUN/checkpoint.pt
     seed: int = 0  # seeds augmentation, batch order and the net's initialisation
@@ -102,9 +113,19 @@ class TrainConfig:
     def __post_init__(self):
         if self.loss not in ("evidential", "l1"):
             raise ValueError(f"loss: expected 'evidential' or 'l1', got {self.loss!r}")
-        for name in ("every", "downscale", "steps", "batch_size", "threads", "ckpt_every", "log_every"):
+        if self.view_geometry not in ("tsdf", "render"):
+            raise ValueError(f"view_geometry: expected 'tsdf' or 'render', got {self.view_geometry!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision: expected 'auto', 'fp32' or 'bf16', got {self.precision!r}")
+        for name in ("every", "steps", "batch_size", "threads", "ckpt_every", "log_every", "eval_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("downscale", "eval_every"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("real_fraction", "l1_warmup"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if self.aug_scale < 1.0:
             raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
         self.extra = [str(e) for e in self.extra]
@@ -172,7 +193,8 @@ def load_frames(scene: str | Path, split: str, every: int, downscale: int):
 
 
 def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig,
-                      hw: tuple[int, int] | None = None, names: list[str] | None = None) -> list[ViewTargets]:
+                      hw: tuple[int, int] | None = None, names: list[str] | None = None,
+                      tsdf=None) -> list[ViewTargets]:
     """Rendered views of the render stage, with ignore masks and κ weights.
 
     ``render_dir`` is a frames-layout scene (``frame-XXXXXX.color.png``, ``.depth.png``, ``.pose.txt``,
@@ -187,6 +209,10 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
             to it (RGB area-averaged, depth as :func:`fastunc.scene.downscale_frame`, variances and
             opacity area-averaged). ``None``: keep the render resolution.
         names: load only these views (frame names, e.g. ``frame-000003``); ``None``: all.
+        tsdf: a :class:`fastunc.tsdf.TSDFVolume` of the real frames: the views' depth is ray-cast
+            in it (at the training resolution) instead of taken from the render, and pixels where
+            the TSDF has no surface or the render depth is more than ``cfg.tsdf_agree_m`` away from
+            it (the colour then belongs to another surface) are ignored. ``None``: render depth.
     """
     root = Path(render_dir)
     if not root.is_dir():
@@ -207,11 +233,17 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
                 unc[k] = cv2.resize(unc[k][: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
         keep = ((unc["color_var"] <= cfg.max_color_var) & (unc["depth_var"] <= cfg.max_depth_var)
                 & (unc["opacity"] >= cfg.min_opacity))
+        depth = unc["depth"]
+        if tsdf is not None:
+            from .tsdf import depth_agreement
+
+            depth = tsdf.raycast(fr.K, fr.c2w, *depth.shape)
+            keep &= depth_agreement(depth, unc["depth"], cfg.tsdf_agree_m)
         kappa = np.where(keep, kappa_from_variance(unc["color_var"], unc["depth_var"]), 0.0)
-        fr.depth = unc["depth"]
+        fr.depth = depth
         views.append(frame_targets(fr, center, kappa))
-    log.info("extra: %d rendered views from %s (%.0f %% of pixels kept)", len(views), root,
-             100.0 * np.mean([(v.weight > 0).mean() for v in views]))
+    log.info("extra: %d rendered views from %s (%.0f %% of pixels kept; depth from %s)", len(views), root,
+             100.0 * np.mean([(v.weight > 0).mean() for v in views]), "the TSDF" if tsdf is not None else "the render")
     return views
 
 
@@ -385,6 +417,65 @@ def _coord_spread(views: list[ViewTargets]) -> float:
     return float(max(np.sqrt(np.mean(pts.astype(np.float64) ** 2)), 1e-3))
 
 
+class _BatchOrder:
+    """Image indices of each batch: views ``0 .. n_real-1`` are real frames, the next ``n_extra`` rendered.
+
+    Each source is drawn without replacement from its own reshuffled queue (one epoch after the
+    other). With rendered views and ``real_fraction > 0`` a batch holds
+    ``max(1, round(real_fraction · B))`` real frames and the rest rendered views (so the real
+    frames are not diluted by however many views were added); otherwise all views are one pool.
+    """
+
+    def __init__(self, n_real: int, n_extra: int, batch_size: int, real_fraction: float):
+        self.B = batch_size
+        if n_extra > 0 and real_fraction > 0:
+            n_r = min(batch_size, max(1, int(round(real_fraction * batch_size))))
+            self.parts = [(0, n_real, n_r), (n_real, n_extra, batch_size - n_r)]
+        else:
+            self.parts = [(0, n_real + n_extra, batch_size)]
+        self.queues = [np.empty(0, np.int64) for _ in self.parts]
+
+    def next(self, rng: np.random.Generator) -> np.ndarray:
+        out = []
+        for i, (start, n, take) in enumerate(self.parts):
+            if take == 0:
+                continue
+            while len(self.queues[i]) < take:
+                self.queues[i] = np.concatenate([self.queues[i], start + rng.permutation(n)])
+            out.append(self.queues[i][:take])
+            self.queues[i] = self.queues[i][take:]
+        return np.concatenate(out)
+
+
+def _eval_frames(cfg: TrainConfig) -> list:
+    """The learning curve's frames: ``cfg.eval_frames`` evenly spaced of ``cfg.eval_split`` (none if
+    the split is off or the scene has no such split)."""
+    if not cfg.eval_split:
+        return []
+    try:
+        frames = load_frames(cfg.scene, cfg.eval_split, 1, cfg.downscale)
+    except ValueError as e:
+        log.info("learning curve off: %s", e)
+        return []
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(cfg.eval_frames, len(frames))).round().astype(int))
+    return [frames[i] for i in idx]
+
+
+def learning_curve_point(net: SCRNet, center, frames) -> dict:
+    """Localize ``frames`` with ``net`` (confident 60 % for the evidential head, all cells for L1):
+    ``median_t_cm``, ``median_r_deg``, ``acc_5cm_5deg`` (%) and ``coord_l1_m`` (mean L1 of the
+    predicted scene coordinates over valid cells). Leaves the net in eval mode."""
+    from .localize import LocalizeConfig, localize_frames, summarize_errors
+
+    net.eval()
+    lc = LocalizeConfig(run="", scene="", mode="confident" if net.evidential else "all", plots=False)
+    with torch.no_grad():
+        recs = localize_frames(net, {"center": center}, frames, lc, progress=False)
+    s = summarize_errors(np.array([r["t_err_m"] for r in recs]), np.array([r["r_err_deg"] for r in recs]))
+    return {"median_t_cm": s["median_t_cm"], "median_r_deg": s["median_r_deg"], "acc_5cm_5deg": s["acc_5cm_5deg"],
+            "coord_l1_m": float(np.nanmean([r["coord_l1_m"] for r in recs]))}
+
+
 def _lr_factor(progress: float) -> float:
     """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
     if progress < 0.05:
@@ -393,13 +484,40 @@ def _lr_factor(progress: float) -> float:
     return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
-def _loss_and_error(net: SCRNet, batch: dict, lam: float) -> tuple[torch.Tensor, float]:
-    raw = net(batch["image_B3HW"])
+def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
+    """The downscale that brings a scene's images closest to ``width`` pixels wide (at least 1).
+
+    Reads one frame of ``split``: 640×480 7-Scenes frames give 2, the 160×120 demo frames 1.
+    """
+    fr = load_frames(scene, split, 10**9, 1)[0]
+    return max(1, int(round(fr.rgb.shape[1] / width)))
+
+
+def resolve_precision(precision: str) -> str:
+    """``"bf16"`` or ``"fp32"``: ``"auto"`` is bf16 only where the CPU computes it natively
+    (AVX512-BF16 or AMX); elsewhere bf16 is emulated and slower than fp32 (measured on an AVX2
+    host: 12.2 s vs 1.65 s per RedKitchen step)."""
+    native = any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_avx512_bf16_supported",
+                                                                         "_is_amx_tile_supported"))
+    if precision == "auto":
+        return "bf16" if native else "fp32"
+    if precision == "bf16" and not native:
+        log.warning("precision bf16: this CPU has no AVX512-BF16/AMX; bf16 is emulated and slower than fp32")
+    return precision
+
+
+def _loss_and_error(net, batch: dict, lam: float, *, evidential: bool, l1: bool = False,
+                    bf16: bool = False) -> tuple[torch.Tensor, float]:
+    """Loss of one batch (``l1``: the L1 loss on γ even for the evidential head) and the batch's
+    median coordinate error (m). ``net`` may be a compiled module, hence ``evidential`` passed in."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        raw = net(batch["image_B3HW"])
+    raw = raw.float()
     mask, weight, target = batch["mask_Bhw"], batch["weight_Bhw"], batch["coords_B3hw"]
-    if net.evidential:
+    if evidential and not l1:
         loss = evidential_loss(raw, target, mask, weight, lam=lam)
     else:
-        loss = l1_loss(raw, target, mask, weight)
+        loss = l1_loss(raw[:, :3], target, mask, weight)
     with torch.no_grad():
         err = (raw[:, :3] - target).norm(dim=1)[mask]
         med = float(err.median()) if err.numel() else float("nan")
@@ -425,13 +543,24 @@ def run_train(cfg: TrainConfig) -> Path:
     if cfg.init and resume_ckpt is None:
         init_net, init_ckpt = load_checkpoint(cfg.init)
 
+    if cfg.downscale == 0:
+        src_tc = (resume_ckpt or init_ckpt or {}).get("train_config") or {}
+        ds = int(src_tc.get("downscale") or 0) or auto_downscale(cfg.scene, cfg.split)
+        cfg = dataclasses.replace(cfg, downscale=ds)
+        log.info("downscale: %d (auto: images about 320 px wide%s)", ds, ", the checkpoint's" if src_tc else "")
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
     src = resume_ckpt or init_ckpt
     center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
     views = [frame_targets(f, center) for f in frames]
+    tsdf = None
+    if cfg.extra and cfg.view_geometry == "tsdf":
+        from .tsdf import fuse_tsdf
+
+        tsdf = fuse_tsdf(frames, voxel=cfg.tsdf_voxel, progress=True)
     for d in cfg.extra:
         root, names = extra_source(d)
-        views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names)
+        views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names, tsdf=tsdf)
+    eval_frames = _eval_frames(cfg)
     t_data = time.perf_counter() - t0
     log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
              t_data, np.round(center, 3).tolist())
@@ -448,6 +577,9 @@ def run_train(cfg: TrainConfig) -> Path:
         coord_scale = _coord_spread(views)
         net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width, coord_scale=coord_scale))
     net = net.to(memory_format=torch.channels_last).train()
+    precision = resolve_precision(cfg.precision)
+    fwd = torch.compile(net) if cfg.compile else net
+    log.info("precision %s%s", precision, ", torch.compile" if cfg.compile else "")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     step, elapsed0 = 0, 0.0
@@ -469,26 +601,40 @@ def run_train(cfg: TrainConfig) -> Path:
             "train_config": asdict(cfg), "center": center.tolist(), "step": step,
             "train_seconds": elapsed0 + time.perf_counter() - t_start, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
-            "n_views": len(views), "n_real": len(frames),
+            "n_views": len(views), "n_real": len(frames), "precision": precision,
         })
 
     t_start = time.perf_counter()
-    order = np.empty(0, np.int64)
+    batches = _BatchOrder(len(frames), len(views) - len(frames), cfg.batch_size, cfg.real_fraction)
+    eval_every = cfg.eval_every or max(1, cfg.steps // 10)
+    eval_s = 0.0  # wall time of learning-curve points (not counted in the training time budget)
+
+    def curve_point() -> None:
+        nonlocal eval_s
+        t = time.perf_counter()
+        point = {"step": step, "seconds": round(elapsed0 + t - t_start - eval_s, 2),
+                 **learning_curve_point(net, center, eval_frames)}
+        net.train()
+        with open(run / "curve.jsonl", "a") as fh:
+            fh.write(json.dumps(point) + "\n")
+        eval_s += time.perf_counter() - t
+
     hist = open(run / "history.jsonl", "a")
     bar = progress_bar(total=cfg.steps, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
     try:
+        if eval_frames and step == 0:
+            curve_point()
         while step < cfg.steps:
-            elapsed = elapsed0 + time.perf_counter() - t_start
+            elapsed = elapsed0 + time.perf_counter() - t_start - eval_s
             if budget > 0 and elapsed >= budget:
                 log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
                 break
             progress = max(step / cfg.steps, elapsed / budget if budget > 0 else 0.0)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(progress)
-            if len(order) < cfg.batch_size:
-                order = np.concatenate([order, rng.permutation(len(ds))])
-            idx, order = order[: cfg.batch_size], order[cfg.batch_size:]
-            loss, med = _loss_and_error(net, ds.sample(idx, rng), cfg.lam)
+            idx = batches.next(rng)
+            loss, med = _loss_and_error(fwd, ds.sample(idx, rng), cfg.lam, evidential=net.evidential,
+                                        l1=progress < cfg.l1_warmup, bf16=precision == "bf16")
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}")
             opt.zero_grad(set_to_none=True)
@@ -501,13 +647,15 @@ def run_train(cfg: TrainConfig) -> Path:
                 hist.write(json.dumps({"step": step, "loss": loss.item(), "median_coord_err_m": med,
                                        "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 2)}) + "\n")
                 hist.flush()
+            if eval_frames and (step % eval_every == 0 or step == cfg.steps):
+                curve_point()
             if step % cfg.ckpt_every == 0:
                 save(final=False)
     finally:
         bar.close()
         hist.close()
     save(final=step >= cfg.steps)
-    t_train = time.perf_counter() - t_start
+    t_train = time.perf_counter() - t_start - eval_s
     log.info("train: %d steps in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, t_train,
              t_train / max(1, step), t_data, ckpt_file)
     return run
@@ -580,6 +728,8 @@ def _train_cmd(args: argparse.Namespace) -> int:
         batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
+        view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
+        eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
     )
     run_train(cfg)
     return 0
@@ -602,7 +752,8 @@ def register_cli(subparsers) -> None:
     t.add_argument("--out", default=d.out, help="run folder (default %(default)s)")
     t.add_argument("--split", default=d.split)
     t.add_argument("--every", type=int, default=d.every, help="every K-th frame (default %(default)s)")
-    t.add_argument("--downscale", type=int, default=d.downscale, help="image downscale (default %(default)s)")
+    t.add_argument("--downscale", type=int, default=d.downscale,
+                   help="image downscale (default: auto, images about 320 px wide: 2 for 640x480, 1 for 160x120)")
     t.add_argument("--extra", action="append", metavar="RENDER_DIR|SELECTION.json",
                    help="add rendered views: a render-stage folder (all views) or a `fastunc select` "
                    "selection file (its selected views); repeatable")
@@ -620,6 +771,19 @@ def register_cli(subparsers) -> None:
     t.add_argument("--max-color-var", type=float, default=d.max_color_var)
     t.add_argument("--max-depth-var", type=float, default=d.max_depth_var)
     t.add_argument("--min-opacity", type=float, default=d.min_opacity)
+    t.add_argument("--view-geometry", choices=("tsdf", "render"), default=d.view_geometry,
+                   help="scene coordinates of rendered views: real depth fused into a TSDF and ray-cast (default), "
+                   "or the render's own depth")
+    t.add_argument("--real-fraction", type=float, default=d.real_fraction,
+                   help="with --extra: share of each batch from the real frames (default %(default)s; 0 = uniform)")
+    t.add_argument("--l1-warmup", type=float, default=d.l1_warmup,
+                   help="fraction of the steps trained with L1 on the coordinates before the NIG loss")
+    t.add_argument("--eval-split", default=d.eval_split,
+                   help="split localized for the learning curve RUN/curve.jsonl (default %(default)s; '' = off)")
+    t.add_argument("--eval-every", type=int, default=d.eval_every, help="steps between curve points (0: steps/10)")
+    t.add_argument("--compile", action="store_true", help="torch.compile the net (pays on 320x240 and larger)")
+    t.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
+                   help="auto: bf16 autocast where the CPU has AVX512-BF16/AMX, else fp32")
     t.set_defaults(func=_train_cmd)
 
     p = sub.add_parser("predict", help="per-frame coordinate and uncertainty maps (.npz + previews)")

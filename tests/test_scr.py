@@ -293,3 +293,94 @@ def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
     assert rc == 2 and "evidential" in capsys.readouterr().err
     rc = cli.main(["localize", str(run), str(demo), "--mode", "all", "--out", str(tmp_path / "loc"), "--no-plots"])
     assert rc == 0 and (tmp_path / "loc" / "report.md").is_file()
+
+
+# ----------------------------------------------------------------------------------------------
+# batches of real and rendered views, learning curve, precision, default resolution, TSDF geometry
+
+
+def test_batch_order_keeps_a_real_share_and_cycles_each_source():
+    from fastunc.scr_train import _BatchOrder
+
+    rng = np.random.default_rng(0)
+    bo = _BatchOrder(n_real=5, n_extra=20, batch_size=8, real_fraction=0.5)
+    batches = [bo.next(rng) for _ in range(10)]
+    for b in batches:
+        assert len(b) == 8 and (b < 5).sum() == 4 and ((b >= 5) & (b < 25)).sum() == 4
+    real = np.concatenate([b[b < 5] for b in batches])
+    np.testing.assert_array_equal(np.bincount(real, minlength=5), [8] * 5)  # 8 epochs of the 5 real frames
+    rendered = np.concatenate([b[b >= 5] for b in batches])
+    np.testing.assert_array_equal(np.bincount(rendered - 5, minlength=20), [2] * 20)
+    # no rendered views, or real_fraction 0: one pool, every index once per epoch
+    for bo in (_BatchOrder(12, 0, 4, 0.5), _BatchOrder(6, 6, 4, 0.0)):
+        idx = np.concatenate([bo.next(rng) for _ in range(3)])
+        np.testing.assert_array_equal(np.sort(idx), np.arange(12))
+
+
+def test_learning_curve_is_logged(trained):
+    run, cfg = trained
+    pts = [json.loads(line) for line in (run / "curve.jsonl").read_text().splitlines()]
+    assert [p["step"] for p in pts] == list(range(0, 301, 30))  # eval_every = steps / 10, plus step 0
+    for p in pts:
+        assert set(p) >= {"step", "seconds", "median_t_cm", "median_r_deg", "acc_5cm_5deg", "coord_l1_m"}
+        assert np.isfinite(p["coord_l1_m"]) and p["median_t_cm"] > 0
+    assert pts[-1]["coord_l1_m"] < pts[0]["coord_l1_m"]  # the test-split coordinates improve with training
+    assert all(b["seconds"] >= a["seconds"] for a, b in zip(pts, pts[1:]))
+
+
+def test_l1_warmup_loss_is_the_l1_loss_on_gamma():
+    from fastunc.evidential import evidential_loss, l1_loss
+    from fastunc.scr_train import _loss_and_error
+
+    torch.manual_seed(0)
+    net = SCRNet(NetConfig(width=8, head_width=16, coord_scale=2.0))
+    batch = {"image_B3HW": torch.rand(2, 3, 32, 48) * 255, "coords_B3hw": torch.randn(2, 3, 4, 6),
+             "mask_Bhw": torch.rand(2, 4, 6) > 0.3, "weight_Bhw": torch.rand(2, 4, 6)}
+    raw = net(batch["image_B3HW"])
+    args = (batch["coords_B3hw"], batch["mask_Bhw"], batch["weight_Bhw"])
+    l1, _ = _loss_and_error(net, batch, 0.01, evidential=True, l1=True)
+    ev, _ = _loss_and_error(net, batch, 0.01, evidential=True, l1=False)
+    torch.testing.assert_close(l1, l1_loss(raw[:, :3], *args))
+    torch.testing.assert_close(ev, evidential_loss(raw, *args, lam=0.01))
+
+
+def test_precision_and_default_resolution(demo, caplog):
+    from fastunc.scr_train import auto_downscale, resolve_precision
+
+    assert resolve_precision("fp32") == "fp32"
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    assert resolve_precision("auto") == ("bf16" if native else "fp32")
+    with caplog.at_level("WARNING"):
+        assert resolve_precision("bf16") == "bf16"
+    assert ("emulated" in caplog.text) == (not native)
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(scene="", precision="fp16")
+    # the 64-px demo frames: ~320 px wide is downscale 1; the rule rounds width / target
+    assert auto_downscale(demo, "train") == 1
+    assert auto_downscale(demo, "train", width=32) == 2
+    assert auto_downscale(demo, "train", width=20) == 3
+
+
+def test_rendered_views_take_their_coordinates_from_the_tsdf(demo, tmp_path):
+    from fastunc.tsdf import fuse_tsdf
+
+    sc = _write_render_dir(demo, tmp_path / "render")
+    # the render's depth is wrong by 0.5 m in a block: its colour there belongs to another surface
+    for fr in sc.frames:
+        p = tmp_path / "render" / f"{fr.name}.unc.npz"
+        with np.load(p) as z:
+            arrs = dict(z)
+        arrs["depth"][10:30, 36:56] += 0.5
+        np.savez(p, **arrs)
+    cfg = TrainConfig(scene="", downscale=1, tsdf_agree_m=0.05)
+    real = load_scene(demo, split="train").frames
+    vol = fuse_tsdf(real)
+    plain = load_render_views(tmp_path / "render", np.zeros(3), cfg)
+    fused = load_render_views(tmp_path / "render", np.zeros(3), cfg, tsdf=vol)
+    for fr, vp, vt in zip(sc.frames, plain, fused):
+        assert (vp.weight[10:30, 36:56] > 0).all()  # the render alone trusts the wrong depth
+        assert (vt.weight[10:30, 36:56] == 0).all()  # the TSDF disagrees by 0.5 m: ignored
+        gt = frame_targets(fr, np.zeros(3)).coords
+        ok = vt.weight > 0
+        assert ok[:, 32:].mean() > 0.5
+        assert np.median(np.linalg.norm(vt.coords[ok] - gt[ok], axis=-1)) < 0.01
