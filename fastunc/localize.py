@@ -410,10 +410,11 @@ def _imwrite(path: str | Path, img_bgr: np.ndarray) -> Path:
 # the stage
 
 
-def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig) -> list[dict]:
-    """Localize each frame; returns one record per frame (errors, pose, counts, timings)."""
+def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig, *, progress: bool = True) -> list[dict]:
+    """Localize each frame; returns one record per frame (errors, pose, counts, timings).
+    ``ckpt`` needs only ``center``; ``progress=False`` hides the bar (learning-curve points)."""
     records = []
-    for fr in progress_bar(frames, desc=f"localize ({cfg.mode}, {cfg.solver})", unit="query"):
+    for fr in progress_bar(frames, desc=f"localize ({cfg.mode}, {cfg.solver})", unit="query", disable=not progress):
         t0 = time.perf_counter()
         pred = predict_frame(net, fr.rgb, ckpt["center"])
         t_net = time.perf_counter() - t0
