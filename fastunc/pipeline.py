@@ -196,7 +196,7 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = {"steps": max(1, scr.steps // 2),
+    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0,  # finetuning starts from a trained net
             **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
@@ -437,12 +437,40 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
                       "score_range": sel["score_range"], "selected_frames": sel["selected_frames"]},
         "figures": sorted(p.name for p in figs.glob("*.png")),
         "stages": stages,
+        "comparison": comparison(results),
         "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
         "this_invocation_seconds": seconds,
     }
     atomic_write_json(run / "report.json", report)
     atomic_write_text(run / "report.md", _report_md(report))
     return report
+
+
+def comparison(results: list[dict]) -> dict:
+    """The method's own comparison from a report's ``results``: views arm minus control (median cm,
+    points at < 5 cm/5° and < 10 cm/10°) and control minus the base net's median (the plateau check:
+    near 0 means the base had converged, so the views arm is not judged against extra steps)."""
+    s = {r["net"]: r["summary"] for r in results}
+    if "control" not in s or "finetuned" not in s:
+        return {}
+    v, c, b = s["finetuned"], s["control"], s["real"]
+    return {"views_minus_control_median_cm": v["median_t_cm"] - c["median_t_cm"],
+            "views_minus_control_acc5": v["acc_5cm_5deg"] - c["acc_5cm_5deg"],
+            "views_minus_control_acc10": v["acc_10cm_10deg"] - c["acc_10cm_10deg"],
+            "control_minus_base_median_cm": c["median_t_cm"] - b["median_t_cm"]}
+
+
+def _comparison_lines(r: dict) -> list[str]:
+    d = comparison(r["results"])
+    if not d:
+        return []
+    better = d["views_minus_control_median_cm"] <= 0 and d["views_minus_control_acc5"] >= 0 \
+        and d["views_minus_control_acc10"] >= 0
+    return [f"**Views vs control**: median {d['views_minus_control_median_cm']:+.2f} cm, "
+            f"{d['views_minus_control_acc5']:+.1f} points under 5 cm/5°, {d['views_minus_control_acc10']:+.1f} points "
+            f"under 10 cm/10° ({'the views are no worse on all three' if better else 'the views lose on at least one'}). "
+            f"Plateau check of the base net: the control's extra real-only steps moved the median by "
+            f"{d['control_minus_base_median_cm']:+.2f} cm.",]
 
 
 def _report_md(r: dict) -> str:
@@ -471,7 +499,7 @@ def _report_md(r: dict) -> str:
         "",
         *(["The control row was finetuned from the same E-SCRNet with the same settings and steps on the real "
            "frames alone: the gap between it and the last row is what the selected views bring; the gap "
-           "between the first two rows is what the extra steps bring.", ""]
+           "between the first two rows is what the extra steps bring.", "", *_comparison_lines(r), ""]
           if any(x["net"] == "control" for x in r["results"]) else []),
         "![error CDFs](figures/cdf.png)",
         "",
