@@ -27,8 +27,8 @@ camera centres (:func:`fastunc.geometry.pose_errors`).
     poses.txt      estimated camera-to-world poses of the localized frames (poses.txt format)
     errors.tsv     per frame: errors, inliers, correspondences, times
     report.md/.json  the summary (median/mean errors, accuracy at 2/5/10 cm·°, coordinate L1, times)
-    cdf.png        cumulative distribution of translation and rotation errors
-    trajectory.png top-down view of ground-truth and estimated camera centres
+    cdf.png/.pdf   cumulative distribution of translation and rotation errors (fastunc.plots)
+    trajectory.png/.pdf  ground-truth and estimated camera centres in 3-D
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ import numpy as np
 import torch
 
 from .geometry import backproject, invert_pose, pose_errors, rigid_fit_batched
-from .io import atomic_write_json, atomic_write_png, atomic_write_text
+from .io import atomic_write_json, atomic_write_text
+from .plots import plot_cdf, plot_trajectory
 from .poses import write_poses
 from .progress import progress_bar
 from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
@@ -60,8 +61,6 @@ __all__ = [
     "SOLVERS",
     "ransac_kabsch",
     "summarize_errors",
-    "plot_cdf",
-    "plot_trajectory",
     "run_localize",
     "register_cli",
 ]
@@ -304,106 +303,6 @@ def summarize_errors(t_err_m: np.ndarray, r_err_deg: np.ndarray) -> dict[str, fl
     for tc, td in THRESHOLDS:
         out[f"acc_{tc:g}cm_{td:g}deg"] = float(100.0 * np.mean((t_cm < tc) & (r < td))) if n else float("nan")
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# plots (OpenCV only)
-
-_COLORS = [(200, 90, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 230)]  # BGR
-
-
-def _axes(img, box, xlim, ylim, xlabel, ylabel, title, nticks=5):
-    """Draw axes with ticks in ``box = (x0, y0, x1, y1)``; returns a data → pixel mapper."""
-    x0, y0, x1, y1 = box
-    black, grey, font = (0, 0, 0), (225, 225, 225), cv2.FONT_HERSHEY_SIMPLEX
-    for i in range(nticks + 1):
-        fx, fy = x0 + (x1 - x0) * i / nticks, y1 - (y1 - y0) * i / nticks
-        cv2.line(img, (int(fx), y0), (int(fx), y1), grey, 1)
-        cv2.line(img, (x0, int(fy)), (x1, int(fy)), grey, 1)
-        xv = xlim[0] + (xlim[1] - xlim[0]) * i / nticks
-        yv = ylim[0] + (ylim[1] - ylim[0]) * i / nticks
-        cv2.putText(img, f"{xv:.3g}", (int(fx) - 12, y1 + 18), font, 0.4, black, 1, cv2.LINE_AA)
-        cv2.putText(img, f"{yv:.3g}", (x0 - 42, int(fy) + 4), font, 0.4, black, 1, cv2.LINE_AA)
-    cv2.rectangle(img, (x0, y0), (x1, y1), black, 1)
-    cv2.putText(img, xlabel, ((x0 + x1) // 2 - 40, y1 + 38), font, 0.45, black, 1, cv2.LINE_AA)
-    cv2.putText(img, ylabel, (x0 - 45, y0 - 10), font, 0.45, black, 1, cv2.LINE_AA)
-    cv2.putText(img, title, (x0 + 5, y0 - 28), font, 0.55, black, 1, cv2.LINE_AA)
-
-    def to_px(x, y):
-        px = x0 + (np.asarray(x, float) - xlim[0]) / (xlim[1] - xlim[0]) * (x1 - x0)
-        py = y1 - (np.asarray(y, float) - ylim[0]) / (ylim[1] - ylim[0]) * (y1 - y0)
-        return np.stack([px, py], -1).round().astype(np.int32)
-
-    return to_px
-
-
-def _legend(img, labels, origin, colors=None):
-    """Line-swatch legend, one row per label, rows 18 px apart from ``origin`` (x, y)."""
-    colors = colors or [_COLORS[i % len(_COLORS)] for i in range(len(labels))]
-    for i, (lab, col) in enumerate(zip(labels, colors)):
-        x, y = origin[0], origin[1] + 18 * i
-        cv2.line(img, (x, y), (x + 20, y), col, 2)
-        cv2.putText(img, lab, (x + 26, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-
-
-def plot_cdf(path: str | Path, curves: dict[str, tuple[np.ndarray, np.ndarray]], *,
-             t_max_cm: float = 20.0, r_max_deg: float = 10.0) -> Path:
-    """CDF of translation (cm) and rotation (°) errors, one curve per label, as a PNG.
-
-    Args:
-        curves: label → ``(t_err_m [N], r_err_deg [N])``; ``inf`` entries (failures) never reach 100 %.
-    """
-    W, H = 980, 430
-    img = np.full((H, W, 3), 255, np.uint8)
-    panels = [((70, 60, 460, 370), t_max_cm, "translation error (cm)", 0, 100.0),
-              ((560, 60, 950, 370), r_max_deg, "rotation error (deg)", 1, 1.0)]
-    for box, xmax, label, which, scale in panels:
-        to_px = _axes(img, box, (0, xmax), (0, 100), label, "% queries", f"CDF of {label.split(' (')[0]}")
-        for ci, (_, errs) in enumerate(curves.items()):
-            e = np.sort(np.asarray(errs[which], np.float64) * scale)
-            if len(e) == 0:
-                continue
-            xs = np.linspace(0, xmax, 400)
-            ys = 100.0 * np.searchsorted(e, xs, side="right") / len(e)
-            cv2.polylines(img, [to_px(xs, ys)], False, _COLORS[ci % len(_COLORS)], 2, cv2.LINE_AA)
-    x1, y1 = panels[0][0][2:]
-    _legend(img, list(curves), (x1 - 200, y1 - 12 - 18 * (len(curves) - 1)))
-    return _imwrite(path, img)
-
-
-def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, ok: np.ndarray) -> Path:
-    """Top-down view (the ground-truth centres' two principal axes) of GT and estimated centres.
-
-    Args:
-        c2w_gt, c2w_est: [N, 4, 4] poses; ok: [N] bool, estimated poses to draw.
-    """
-    gt = np.asarray(c2w_gt)[:, :3, 3]
-    est = np.asarray(c2w_est)[:, :3, 3]
-    mean = gt.mean(0)
-    _, _, vt = np.linalg.svd(gt - mean, full_matrices=False) if len(gt) > 1 else (None, None, np.eye(3))
-    axes = vt[:2]
-    g2, e2 = (gt - mean) @ axes.T, (est - mean) @ axes.T
-    both = np.concatenate([g2, e2[ok]]) if ok.any() else g2
-    lo, hi = both.min(0), both.max(0)
-    span = max(float((hi - lo).max()), 1e-3) * 1.1
-    c = (lo + hi) / 2
-    W, H = 640, 640
-    img = np.full((H, W, 3), 255, np.uint8)
-    to_px = _axes(img, (70, 70, 600, 600), (c[0] - span / 2, c[0] + span / 2), (c[1] - span / 2, c[1] + span / 2),
-                  "principal axis 1 (m)", "axis 2 (m)", "camera centres, top-down")
-    gp, ep = to_px(g2[:, 0], g2[:, 1]), to_px(e2[:, 0], e2[:, 1])
-    for i in np.flatnonzero(ok):
-        cv2.line(img, tuple(gp[i]), tuple(ep[i]), (180, 180, 180), 1, cv2.LINE_AA)
-    cv2.polylines(img, [gp], False, _COLORS[2], 2, cv2.LINE_AA)
-    for i in np.flatnonzero(ok):
-        cv2.circle(img, tuple(ep[i]), 2, _COLORS[1], -1, cv2.LINE_AA)
-    _legend(img, ["ground truth", f"estimated ({int(ok.sum())}/{len(ok)} localized)"], (380, 30),
-            [_COLORS[2], _COLORS[1]])
-    return _imwrite(path, img)
-
-
-def _imwrite(path: str | Path, img_bgr: np.ndarray) -> Path:
-    return atomic_write_png(path, img_bgr[..., ::-1])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -19,10 +19,10 @@ import numpy as np
 from .fit import load_run, preview_panel
 from .io import atomic_write_json, atomic_write_png
 from .metrics import ause, psnr, spearman
+from .plots import plot_sparsification
 from .progress import progress_bar
 from .scene import load_scene
 from .unerf import render_image
-from .viz import hstack_panels, plot_curves
 
 log = logging.getLogger(__name__)
 
@@ -107,17 +107,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "frames": [f.name for f in frames],
     }
     fr = np.arange(cfg.ause_steps) / cfg.ause_steps
-    plots = []
-    for kind in ("color", "depth"):
-        if curves[kind]:
-            c, o = np.mean(curves[kind], 0), np.mean(curves[f"{kind}_oracle"], 0)
-            plots.append(("", plot_curves(
-                [("by predicted variance", fr, c, (220, 60, 30)), ("oracle (true error)", fr, o, (30, 120, 220)),
-                 ("random", fr, np.ones_like(fr), (120, 120, 120))],
-                title=f"{kind} sparsification, AUSE {res[f'ause_{kind}']:.3f} (random {res[f'ause_{kind}_random']:.3f})",
-                xlabel="fraction of pixels removed", ylabel="normalised RMSE", ylim=(0.0, 1.2))))
-    if plots:
-        atomic_write_png(out_dir / f"sparsification_{cfg.split}.png", hstack_panels(plots))
+    panels = {f"{kind} sparsification, AUSE {res[f'ause_{kind}']:.3f} (random {res[f'ause_{kind}_random']:.3f})":
+              {"by predicted variance": np.mean(curves[kind], 0),
+               "oracle (true error)": np.mean(curves[f"{kind}_oracle"], 0), "random": np.ones_like(fr)}
+              for kind in ("color", "depth") if curves[kind]}
+    if panels:
+        plot_sparsification(out_dir / f"sparsification_{cfg.split}.png", fr, panels)
     json_path = Path(cfg.json) if cfg.json else out_dir / f"eval_{cfg.split}.json"
     atomic_write_json(json_path, res)
     res["json"] = str(json_path)

@@ -404,7 +404,7 @@ def result_table(report: dict) -> str:
 
 def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     """``RUN/report.{md,json}`` and ``RUN/figures/`` from the stage markers and outputs."""
-    from .localize import plot_cdf
+    from .plots import plot_cdf
 
     run = Path(cfg.out)
     markers = {s: _read_marker(_marker(run, s)) or {} for s in ("scene", *STAGES)}
@@ -421,6 +421,7 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
                            np.array([f["r_err_deg"] for f in loc[r["net"]]["frames"]], float)) for r in results}
     plot_cdf(figs / "cdf.png", curves)
     for src, dst in ((run / "localize" / "finetuned" / "trajectory.png", "trajectory.png"),
+                     (run / "localize" / "finetuned" / "trajectory.pdf", "trajectory.pdf"),
                      (run / "select" / "selection.png", "selected_views.png")):
         if src.is_file():
             atomic_write_bytes(figs / dst, src.read_bytes())

@@ -21,8 +21,9 @@ import sys
 import time
 from pathlib import Path
 
-from fastunc.localize import LocalizeConfig, plot_cdf, run_localize
+from fastunc.localize import LocalizeConfig, run_localize
 from fastunc.io import atomic_write_json, atomic_write_text
+from fastunc.plots import plot_cdf
 from fastunc.scr_train import TrainConfig, load_checkpoint, load_frames, run_train
 
 log = logging.getLogger("bench_scr")

@@ -14,8 +14,6 @@ from fastunc.demo_scene import make_demo_scene
 from fastunc.geometry import look_at, pose_errors, project, transform_points
 from fastunc.localize import (
     LocalizeConfig,
-    plot_cdf,
-    plot_trajectory,
     ransac_kabsch,
     ransac_pnp,
     select_correspondences,
@@ -175,22 +173,6 @@ def test_pipeline_localize_table_sets_the_solver():
     assert {c.solver for c in cfgs["localize"].values()} == {"kabsch"}
     assert {c.inlier_m for c in cfgs["localize"].values()} == {0.05}
     assert {c.solver for c in stage_configs(PipelineConfig(scene="s", out="o"))["localize"].values()} == {"pnp"}
-
-
-def test_plots_write_pngs(tmp_path):
-    rng = np.random.default_rng(3)
-    t, r = rng.exponential(0.05, 30), rng.exponential(2.0, 30)
-    t[0] = r[0] = np.inf
-    p = plot_cdf(tmp_path / "cdf.png", {"a": (t, r), "b": (t * 2, r * 2)})
-    img = cv2.imread(str(p))
-    assert img is not None and img.shape[2] == 3 and img.std() > 0
-    gt = np.stack([look_at([np.cos(a), np.sin(a), 0.0], [0, 0, 0.5]) for a in np.linspace(0, 3, 30)])
-    est = gt.copy()
-    est[:, :3, 3] += rng.normal(scale=0.02, size=(30, 3))
-    ok = np.ones(30, bool)
-    ok[5] = False
-    img = cv2.imread(str(plot_trajectory(tmp_path / "traj.png", gt, est, ok)))
-    assert img is not None and img.shape == (640, 640, 3)
 
 
 # ----------------------------------------------------------------------------------------------
