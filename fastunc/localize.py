@@ -87,7 +87,7 @@ class LocalizeConfig:
     mode: str = "confident"  # confident | all | uncertain
     solver: str = "pnp"  # pnp (RGB queries) | kabsch (RGB-D queries: rigid fit to the query's depth)
     reproj_px: float = 5.0  # RANSAC inlier threshold, pixels (of the net's input image), solver pnp
-    inlier_m: float = 0.1  # RANSAC inlier threshold, metres (3-D distance), solver kabsch
+    inlier_m: float = 0.05  # RANSAC inlier threshold, metres (3-D distance), solver kabsch (BENCHMARKS.md)
     iterations: int = 1000  # max RANSAC iterations
     confidence: float = 0.999  # RANSAC early-stop confidence
     min_inliers: int = 10  # fewer inliers: the frame counts as not localized
@@ -211,7 +211,7 @@ def _ransac_iterations(inlier_frac: float, confidence: float, sample: int, cap: 
     return min(cap, int(math.ceil(math.log(1.0 - confidence) / math.log(1.0 - p_good))))
 
 
-def ransac_kabsch(cam_N3: np.ndarray, world_N3: np.ndarray, *, inlier_m: float = 0.1, iterations: int = 1000,
+def ransac_kabsch(cam_N3: np.ndarray, world_N3: np.ndarray, *, inlier_m: float = 0.05, iterations: int = 1000,
                   confidence: float = 0.999, min_inliers: int = 10, seed: int = 0, batch: int = 64) -> PnPResult:
     """Camera-to-world pose from 3D–3D correspondences: 3-point rigid-fit RANSAC + Kabsch refinement.
 
