@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.localize",
     "fastunc.select",
     "fastunc.pipeline",  # pipeline and demo
+    "fastunc.sweep",  # scenes x seeds, serially or as Ray tasks
 )
 
 

@@ -65,7 +65,7 @@ import numpy as np
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["PipelineConfig", "STAGES", "STAGE_FUNCS", "DEMO_SETTINGS", "run_pipeline", "run_demo",
-           "result_table", "register_cli"]
+           "prepare_run", "run_stage", "ensure_demo_scene", "result_table", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -317,6 +317,79 @@ def _say(msg: str) -> None:
     print(f"[pipeline] {msg}", file=sys.stderr, flush=True)
 
 
+def prepare_run(cfg: PipelineConfig, redo: tuple[str, ...] = ()) -> Path:
+    """Validate ``cfg`` and ``redo``, make the run folder and write ``RUN/pipeline.json``; returns RUN."""
+    cfg.validate()
+    bad = sorted(set(redo) - set(STAGES))
+    if bad:
+        raise ValueError(f"redo: unknown stage(s) {bad}; stages are {list(STAGES)}")
+    run = Path(cfg.out)
+    if run.is_dir() and any(run.iterdir()) and not ((run / "pipeline.json").is_file() or (run / "stages").is_dir()):
+        # stale stage outputs are removed: never do that in a folder the pipeline did not make
+        raise ValueError(f"{run}: exists, is not empty and is not a pipeline run folder; choose another --out")
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run / "pipeline.json", asdict(cfg))
+    return run
+
+
+def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, ran=(), redo: tuple[str, ...] = (),
+              progress: Callable[[str], None] = _say, invocation: str | None = None) -> bool:
+    """Run one stage of a prepared run folder (:func:`prepare_run`) unless it is complete; True if it ran.
+
+    The rules are the module docstring's (markers, settings, dependencies that ran, ``redo``).  This is
+    what :func:`run_pipeline` calls per stage, and what :mod:`fastunc.sweep` submits as one unit.
+
+    Args:
+        cfg: the pipeline config.
+        stage: a name of :data:`STAGES`.
+        configs: ``stage_configs(cfg)`` if already built.
+        ran: stages that ran earlier in this invocation (a stage whose dependency ran runs again).
+        redo: stages to run again even if complete.
+        progress: called with one line per stage event.
+        invocation: an id of this invocation, kept in the started marker.  A stage already started in
+            the same invocation (a retried task whose worker died) resumes: its dependencies that ran,
+            ran before it started, and a ``redo`` was already done.
+    """
+    deps = STAGES[stage]
+    run = Path(cfg.out)
+    configs = configs if configs is not None else stage_configs(cfg)
+    tag = f"{list(STAGES).index(stage) + 1}/{len(STAGES)} {stage}"
+    settings = _settings(cfg, stage)
+    done = _read_marker(_marker(run, stage))
+    started = _read_marker(_marker(run, stage, started=True))
+    again = invocation is not None and started is not None and started.get("invocation") == invocation
+    why = None
+    if stage in redo and not again:
+        why = "asked to redo"
+    elif any(d in ran for d in deps) and not again:
+        why = f"{', '.join(d for d in deps if d in ran)} ran again"
+    elif done is not None and done.get("settings") != settings:
+        why = "settings changed"
+    if done is not None and why is None:
+        progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran)")
+        return False
+    if why is None and started is not None and started.get("settings") != settings:
+        why = "settings changed since the interrupted run"
+    fresh = why is not None or started is None
+    if fresh:  # nothing of this stage's outputs is reused
+        _remove_outputs(run, stage)
+        had = done is not None or started is not None
+        progress(f"{tag}: {why}: running from scratch" if had and why else f"{tag}: running")
+    else:
+        progress(f"{tag}: resuming the interrupted run")
+    _marker(run, stage).unlink(missing_ok=True)
+    atomic_write_json(_marker(run, stage, started=True), {"stage": stage, "settings": settings,
+                                                          **({"invocation": invocation} if invocation else {})})
+    t0 = time.perf_counter()
+    summary = STAGE_FUNCS[stage](configs[stage], run)
+    seconds = time.perf_counter() - t0
+    atomic_write_json(_marker(run, stage), {"stage": stage, "settings": settings, "seconds": seconds,
+                                            "resumed": not fresh, "finished": time.time(), "summary": summary})
+    _marker(run, stage, started=True).unlink(missing_ok=True)
+    progress(f"{tag}: done in {seconds:.1f} s")
+    return True
+
+
 def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = _say,
                  ran_before: tuple[str, ...] = ()) -> dict:
     """Run (or resume) every stage, then write the report; returns the report dict.
@@ -330,53 +403,13 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     Returns:
         the report (as ``RUN/report.json``); ``report["stages"]`` says which stages ran or were skipped.
     """
-    cfg.validate()
-    bad = sorted(set(redo) - set(STAGES))
-    if bad:
-        raise ValueError(f"redo: unknown stage(s) {bad}; stages are {list(STAGES)}")
-    run = Path(cfg.out)
-    if run.is_dir() and any(run.iterdir()) and not ((run / "pipeline.json").is_file() or (run / "stages").is_dir()):
-        # stale stage outputs are removed: never do that in a folder the pipeline did not make
-        raise ValueError(f"{run}: exists, is not empty and is not a pipeline run folder; choose another --out")
-    run.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run / "pipeline.json", asdict(cfg))
+    run = prepare_run(cfg, redo)
     configs = stage_configs(cfg)
     t_all = time.perf_counter()
     ran: set[str] = set(ran_before)
-    for i, (stage, deps) in enumerate(STAGES.items(), 1):
-        tag = f"{i}/{len(STAGES)} {stage}"
-        settings = _settings(cfg, stage)
-        done = _read_marker(_marker(run, stage))
-        started = _read_marker(_marker(run, stage, started=True))
-        why = None
-        if stage in redo:
-            why = "asked to redo"
-        elif any(d in ran for d in deps):
-            why = f"{', '.join(d for d in deps if d in ran)} ran again"
-        elif done is not None and done.get("settings") != settings:
-            why = "settings changed"
-        if done is not None and why is None:
-            progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran)")
-            continue
-        if why is None and started is not None and started.get("settings") != settings:
-            why = "settings changed since the interrupted run"
-        fresh = why is not None or started is None
-        if fresh:  # nothing of this stage's outputs is reused
-            _remove_outputs(run, stage)
-            had = done is not None or started is not None
-            progress(f"{tag}: {why}: running from scratch" if had and why else f"{tag}: running")
-        else:
-            progress(f"{tag}: resuming the interrupted run")
-        _marker(run, stage).unlink(missing_ok=True)
-        atomic_write_json(_marker(run, stage, started=True), {"stage": stage, "settings": settings})
-        t0 = time.perf_counter()
-        summary = STAGE_FUNCS[stage](configs[stage], run)
-        seconds = time.perf_counter() - t0
-        atomic_write_json(_marker(run, stage), {"stage": stage, "settings": settings, "seconds": seconds,
-                                                "resumed": not fresh, "finished": time.time(), "summary": summary})
-        _marker(run, stage, started=True).unlink(missing_ok=True)
-        ran.add(stage)
-        progress(f"{tag}: done in {seconds:.1f} s")
+    for stage in STAGES:
+        if run_stage(cfg, stage, configs=configs, ran=ran, redo=redo, progress=progress):
+            ran.add(stage)
     report = write_report(cfg, ran, time.perf_counter() - t_all)
     progress(f"report: {run / 'report.md'}")
     return report
@@ -542,8 +575,6 @@ DEMO_SETTINGS: dict = {
 def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[str, ...] = (),
              progress: Callable[[str], None] = _say) -> dict:
     """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent."""
-    from .demo_scene import make_demo_scene
-
     config = dict(config or {})
     bad = sorted({"scene", "out"} & set(config))
     if bad:
@@ -552,16 +583,25 @@ def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[
     scene = run / "scene"
     cfg = PipelineConfig(scene=str(scene), out=str(run)).merged(DEMO_SETTINGS).merged(config)
     cfg.validate()  # bad settings fail before minutes of work
-    ran = ()
-    if not (scene / "scene.json").is_file():
-        progress("0 scene: generating the demo scene")
-        t0 = time.perf_counter()
-        make_demo_scene(scene)
-        atomic_write_json(_marker(run, "scene"), {"stage": "scene", "seconds": time.perf_counter() - t0})
-        ran = ("scene",)
-    else:
-        progress("0 scene: demo scene present, reused")
+    ran = ("scene",) if ensure_demo_scene(run, progress) else ()
     return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran)
+
+
+def ensure_demo_scene(run, progress: Callable[[str], None] = _say) -> bool:
+    """Generate the demo scene into ``RUN/scene`` unless it is there (marker ``stages/scene.json``);
+    True if it was generated."""
+    from .demo_scene import make_demo_scene
+
+    run = Path(run)
+    scene = run / "scene"
+    if (scene / "scene.json").is_file():
+        progress("0 scene: demo scene present, reused")
+        return False
+    progress("0 scene: generating the demo scene")
+    t0 = time.perf_counter()
+    make_demo_scene(scene)
+    atomic_write_json(_marker(run, "scene"), {"stage": "scene", "seconds": time.perf_counter() - t0})
+    return True
 
 
 # ----------------------------------------------------------------------------------------------

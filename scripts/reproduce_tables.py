@@ -20,6 +20,11 @@ Every unit of work writes its outputs atomically and is skipped when its report 
 interrupted run resumes where it stopped (the pipeline stages resume from their checkpoints).
 After every unit ``OUT/tables.md`` and ``OUT/tables.json`` are rewritten with what exists.
 
+Engine (:mod:`fastunc.sweep`): with Ray installed (``pip install 'fastunc[cluster]'``) each unit, a
+pipeline stage or a row for one seed, is a Ray task on a local Ray on this machine's cores, or on a
+cluster with ``--address ADDR`` (OUT on a path every node sees); a task whose worker dies is retried
+and resumes.  ``--engine serial`` (or no Ray) runs the same units one after another, as before.
+
     python scripts/reproduce_tables.py --demo --out runs/tables-demo             # ~25 min, 3 seeds
     python scripts/reproduce_tables.py --scene ../shared/data/7scenes-redkitchen \\
         --out runs/tables-redkitchen --seeds 1                                    # ~90 min
@@ -41,9 +46,11 @@ import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
 from fastunc.localize import LocalizeConfig, query_frames, run_localize
-from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, run_demo, run_pipeline, stage_configs
+from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, stage_configs
 from fastunc.scr_train import load_checkpoint, run_train
 from fastunc.select import run_select
+from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, engine_options, pipeline_units,
+                           run_units)
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
 #: pipeline fits the issue's 60 minutes on two cores: fit 1500 steps (~8 min), 200 candidates
@@ -161,17 +168,21 @@ def tables_markdown(res: dict) -> str:
 
 
 class Reproduction:
-    """The base pipeline and the extra rows, in ``out``; ``results`` is what ``tables.json`` holds."""
+    """The base pipeline and the extra rows, in ``out``; ``results`` is what ``tables.json`` holds.
+
+    :meth:`units` is the one definition of the work and its dependencies; :meth:`run` hands it to
+    :func:`fastunc.sweep.run_units`, serially (the list order) or as Ray tasks, and every finished
+    unit's row is recorded and the tables rewritten (:meth:`on_done`).
+    """
 
     def __init__(self, cfg: PipelineConfig, out: Path, seeds: int, demo_config: dict | None = None):
-        self.cfg, self.out, self.seeds, self.demo_config = cfg, out, seeds, demo_config
+        self.cfg, self.out, self.seeds, self.demo = cfg, out, seeds, demo_config is not None
         self.base = Path(cfg.out)
         self.path = out / "tables.json"
         self.results = read_json(self.path) if self.path.is_file() else {}
         self.results.update(scene=cfg.scene, seeds=seeds)
         self.results.setdefault("rows", {})
         self.results.setdefault("seconds", {})
-        self._frames = None
 
     def save(self) -> None:
         atomic_write_json(self.path, self.results)
@@ -186,64 +197,21 @@ class Reproduction:
             self.results["seconds"][unit] = seconds
         self.save()
 
-    def frames(self, lc: LocalizeConfig):
-        if self._frames is None:
-            # every net here trains at the base E-SCRNet's downscale: load the queries once, at it
-            self._frames = query_frames(lc, load_checkpoint(self.base / "scr")[1])
-        return self._frames
-
-    def localize(self, run: Path, name: str, mode: str) -> dict:
-        lc = dataclasses.replace(self.configs["localize"]["real"], run=str(run), out=str(run / f"localize-{mode}"),
-                                 mode=mode)
-        rep = Path(lc.out) / "report.json"
-        if rep.is_file():
-            return read_json(rep)["summary"]
-        _say(f"localize {name} ({mode})")
-        return run_localize(lc, frames=self.frames(lc))["summary"]
-
-    def train(self, tc, name: str) -> float | None:
-        """Train (or resume) ``tc`` unless its run is complete; returns its seconds, None if skipped."""
-        done = Path(tc.out) / "done.json"
-        if done.is_file():
-            return None
-        _say(f"train {name} -> {tc.out} ({tc.steps} steps, loss {tc.loss})")
-        t0 = time.perf_counter()
-        run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
-        seconds = time.perf_counter() - t0
-        atomic_write_json(done, {"seconds": seconds})
-        return seconds
-
-    def run(self) -> None:
-        t0 = time.perf_counter()
-        if self.demo_config is not None:  # the demo: its scene is generated if absent
-            report = run_demo(str(self.base), config=self.demo_config, progress=_say)
-        else:
-            report = run_pipeline(self.cfg, progress=_say)
-        self.configs = stage_configs(self.cfg)
-        scr, ft = self.configs["scr"], self.configs["finetune"]
-        sel_cfg = self.configs["select"]
-        self.results["pipeline_seconds"] = report["total_stage_seconds"]
-        for s in report["stages"]:
-            self.results["seconds"][f"pipeline: {s['stage']}"] = s["seconds"]
-        by_net = {r["net"]: r["summary"] for r in report["results"]}
-        self.results["info"] = {
-            "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
-            "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
-            "scr_steps": scr.steps, "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
-            "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]}
-        self._record("escrnet", 0, by_net["real"], "", None)
-        self._record("high", 0, by_net["finetuned"], "", None)
-        if "control" in by_net:
-            self._record("control", 0, by_net["control"], "", None)
-        _say(f"base pipeline done ({time.perf_counter() - t0:.0f} s this invocation)")
-
-        # Table V: the base E-SCRNet with all and with the uncertain correspondences
-        for mode in ("all", "uncertain"):
-            t = time.perf_counter()
-            s = self.localize(self.base / "scr", "E-SCRNet", mode)
-            self._record(f"escrnet_{mode}", 0, s, f"localize E-SCRNet {mode}", time.perf_counter() - t)
-
+    def units(self) -> list[Unit]:
+        """Every unit of the tables with what it reads, in the order a serial run does them: the base
+        pipeline's stages (after the demo scene), Table V's localizations of the base E-SCRNet, then
+        per seed the finetuning rows (each after its selection) and, with seed 0, the SCRNets."""
+        configs = stage_configs(self.cfg)
+        scr, ft, sel_cfg, lc = configs["scr"], configs["finetune"], configs["select"], configs["localize"]["real"]
+        after = ("scene",) if self.demo else ()
+        units = [Unit("scene", demo_scene_unit, (str(self.base), _say), memory_gb=MEMORY_GB["scene"])] if self.demo else []
+        units += pipeline_units(self.cfg, after=after, progress=_say)
+        t_mem = MEMORY_GB["finetune"]
+        for mode in ("all", "uncertain"):  # Table V: the base E-SCRNet with all / the uncertain correspondences
+            units.append(Unit(f"localize E-SCRNet {mode}", _localize_unit, (lc, str(self.base / "scr"), mode),
+                              deps=("scr",), cpus=lc.threads, memory_gb=MEMORY_GB["localize"]))
         rows = self.out / "rows"
+        names = {u.name for u in units}
         # Tables III / IV: the other finetuning rows, seed 0 first (all rows), then the further seeds
         for seed in range(self.seeds):
             for name, (policy, pruned) in FINETUNE_ROWS.items():
@@ -252,30 +220,115 @@ class Reproduction:
                 if name == "control" and not self.cfg.control:
                     continue
                 tag = f"{name}-s{seed}"
-                extra = []
+                extra, deps = [], ["scr"]
                 if policy is not None:
                     sel_file = rows / f"select-{name}-s{seed}.json" if policy == "random" else rows / f"select-{name}.json"
-                    if not sel_file.is_file():
+                    sel = f"select {sel_file.stem}"
+                    if sel not in names:  # one selection per policy (per seed for random): the first row makes it
                         sc = dataclasses.replace(sel_cfg, policy=policy, seed=seed, out=str(sel_file), previews=True,
                                                  **({} if pruned else _NO_PRUNE_SELECT))
-                        _say(f"select {name} -> {sel_file}")
-                        run_select(sc)
-                    extra = [str(sel_file)]
+                        units.append(Unit(sel, _select_unit, (sc, name), deps=("render", "scr"), cpus=sc.threads,
+                                          memory_gb=MEMORY_GB["select"]))
+                        names.add(sel)
+                    extra, deps = [str(sel_file)], deps + [sel]
                 tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
                                          **({} if pruned else _NO_PRUNE_TRAIN))
-                secs = self.train(tc, tag)
-                s = self.localize(Path(tc.out), tag, "confident")
-                self._record(name, seed, s, f"finetune {tag}", secs)
+                units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
+                                  deps=tuple(deps), cpus=tc.threads, memory_gb=t_mem))
             if seed == 0:
                 # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
                 for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
                     tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
-                    secs = self.train(tc, name)
-                    s = self.localize(Path(tc.out), name, "all")
-                    if name == "scrnet_all":
-                        self.results["info"]["n_all"] = int(load_checkpoint(tc.out)[1]["n_real"])
-                    self._record(name, 0, s, f"train {name}", secs)
-        _say(f"tables: {self.out / 'tables.md'}")
+                    units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
+                                      cpus=tc.threads, memory_gb=t_mem))
+        return units
+
+    def on_done(self, unit: Unit, result, info: dict) -> None:
+        """A finished unit's row goes into the tables, which are rewritten."""
+        if unit.name == "report":
+            self._record_base(result)
+        elif isinstance(result, dict) and "row" in result:
+            if "n_all" in result:
+                self.results.setdefault("info", {})["n_all"] = result["n_all"]
+            self._record(result["row"], result["seed"], result["summary"], unit.name, result["seconds"])
+
+    def _record_base(self, report: dict) -> None:
+        configs = stage_configs(self.cfg)
+        scr, ft = configs["scr"], configs["finetune"]
+        self.results["pipeline_seconds"] = report["total_stage_seconds"]
+        for s in report["stages"]:
+            self.results["seconds"][f"pipeline: {s['stage']}"] = s["seconds"]
+        by_net = {r["net"]: r["summary"] for r in report["results"]}
+        self.results.setdefault("info", {}).update({
+            "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
+            "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
+            "scr_steps": scr.steps, "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
+            "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]})
+        self._record("escrnet", 0, by_net["real"], "", None)
+        self._record("high", 0, by_net["finetuned"], "", None)
+        if "control" in by_net:
+            self._record("control", 0, by_net["control"], "", None)
+        _say("base pipeline done")
+
+    def run(self, **engine) -> None:
+        """Run (or resume) every unit; ``engine``: :func:`fastunc.sweep.run_units`' engine options."""
+        t0 = time.perf_counter()
+        run_units(self.units(), on_done=self.on_done, progress=_say, **engine)
+        _say(f"tables: {self.out / 'tables.md'} ({time.perf_counter() - t0:.0f} s this invocation)")
+
+
+# The units' work (module-level: Ray ships them to its workers).  Each skips what its outputs say is
+# done and resumes an interrupted training from its checkpoint.
+
+#: Query frames per (scene, split, every, downscale), loaded once per process.
+_FRAMES: dict = {}
+
+
+def _localize(lc: LocalizeConfig, run: Path, name: str, mode: str) -> dict:
+    lc = dataclasses.replace(lc, run=str(run), out=str(run / f"localize-{mode}"), mode=mode)
+    rep = Path(lc.out) / "report.json"
+    if rep.is_file():
+        return read_json(rep)["summary"]
+    _say(f"localize {name} ({mode})")
+    ckpt = load_checkpoint(lc.run)[1]
+    key = (lc.scene, lc.split, lc.every, int(ckpt["train_config"]["downscale"]))
+    if key not in _FRAMES:  # every net here trains at the base E-SCRNet's downscale: loaded once
+        _FRAMES[key] = query_frames(lc, ckpt)
+    return run_localize(lc, frames=_FRAMES[key])["summary"]
+
+
+def _train(tc, name: str) -> float | None:
+    """Train (or resume) ``tc`` unless its run is complete; returns its seconds, None if skipped."""
+    done = Path(tc.out) / "done.json"
+    if done.is_file():
+        return None
+    _say(f"train {name} -> {tc.out} ({tc.steps} steps, loss {tc.loss})")
+    t0 = time.perf_counter()
+    run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
+    seconds = time.perf_counter() - t0
+    atomic_write_json(done, {"seconds": seconds})
+    return seconds
+
+
+def _localize_unit(lc: LocalizeConfig, run: str, mode: str, inputs: dict) -> dict:
+    t0 = time.perf_counter()
+    s = _localize(lc, Path(run), "E-SCRNet", mode)
+    return {"row": f"escrnet_{mode}", "seed": 0, "summary": s, "seconds": time.perf_counter() - t0}
+
+
+def _select_unit(sc, name: str, inputs: dict) -> dict:
+    if not Path(sc.out).is_file():
+        _say(f"select {name} -> {sc.out}")
+        run_select(sc)
+    return {"selection": sc.out}
+
+
+def _row_unit(row: str, seed: int, tag: str, tc, lc: LocalizeConfig, mode: str, inputs: dict) -> dict:
+    secs = _train(tc, tag)
+    out = {"row": row, "seed": seed, "summary": _localize(lc, Path(tc.out), tag, mode), "seconds": secs}
+    if row == "scrnet_all":
+        out["n_all"] = int(load_checkpoint(tc.out)[1]["n_real"])
+    return out
 
 
 def main(argv=None) -> int:
@@ -286,9 +339,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (base pipeline in OUT/pipeline, rows in OUT/rows)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds of the finetuning rows (default 3)")
     ap.add_argument("--config", help="pipeline settings (JSON/TOML) over the preset's")
+    add_engine_args(ap)
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds: must be >= 1")
+    try:
+        engine = engine_options(args)
+    except ValueError as e:
+        ap.error(str(e))
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     extra = {}
@@ -304,7 +362,7 @@ def main(argv=None) -> int:
         cfg = PipelineConfig(scene=args.scene, out=str(out / "pipeline")).merged(SCENE_SETTINGS)
     cfg = cfg.merged(extra).validate()
     out.mkdir(parents=True, exist_ok=True)
-    Reproduction(cfg, out, args.seeds, extra if args.demo else None).run()
+    Reproduction(cfg, out, args.seeds, extra if args.demo else None).run(**engine)
     print((out / "tables.md").read_text())
     return 0
 

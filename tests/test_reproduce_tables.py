@@ -53,7 +53,8 @@ def test_tiny_run_end_to_end_then_resumes(scene, tmp_path, monkeypatch):
     # the tiny fit's views are noisy: pixel thresholds off too, so the selected views are trained on
     cfg.write_text(json.dumps({**TINY, "finetune": {"max_color_var": 10.0, "max_depth_var": 10.0, "min_opacity": 0.0}}))
     out = tmp_path / "tables"
-    args = ["--scene", str(scene), "--out", str(out), "--seeds", "2", "--config", str(cfg)]
+    # the serial engine (Ray, when installed, is the default: tests/test_sweep.py runs that one)
+    args = ["--scene", str(scene), "--out", str(out), "--seeds", "2", "--config", str(cfg), "--engine", "serial"]
     assert rt.main(args) == 0
     res = json.loads((out / "tables.json").read_text())
     n = {name: len(v) for name, v in res["rows"].items()}

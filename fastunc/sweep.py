@@ -1,0 +1,510 @@
+"""``fastunc sweep``: pipelines (and the paper-table rows) as units of work, run serially or as Ray tasks.
+
+A *unit* (:class:`Unit`) is one resumable piece of work and the units whose results it reads: a
+pipeline stage of one scene and seed (:func:`pipeline_units`), or a row of the paper tables for one
+seed (``scripts/reproduce_tables.py``).  A list of units is the whole definition of a sweep, and
+:func:`run_units` runs that one list either
+
+- ``serial``: in list order, in this process: what fastunc always did, no Ray needed; or
+- ``ray``: each unit becomes a Ray task once the units it depends on are done, reserving the CPUs it
+  runs threads on and the memory it peaks at.  By default on a local Ray started in this process on
+  this machine's cores; ``address`` joins a running cluster (every node must see the run folders at
+  the same path: a shared file system).  Ray is the optional extra ``pip install 'fastunc[cluster]'``.
+
+``engine="auto"`` (the CLI's default) is Ray when it is installed, else serial; a local Ray that does
+not start (an overloaded machine) falls back to serial with a warning: the results are the same.
+
+Resuming and dead workers.  Every unit resumes from its own outputs (pipeline stages from their
+markers and checkpoints, table rows from their ``done.json`` and reports), so a stopped sweep
+continues when run again, and a Ray task whose worker dies (killed, out of memory, node lost) is
+retried (``retries``) and continues from the dead worker's last checkpoint.  ``on_done`` runs in the
+driver as each unit finishes: that is where tables are rewritten.
+
+Same numbers.  A unit sets torch's thread count (and, in a Ray worker, ``FASTUNC_THREADS`` for
+Taichi) to the CPUs it reserves before it runs, so it computes the same thing whatever ran before it
+in the same process; on one machine the Ray path gives the serial path's tables (tests/test_sweep.py).
+
+Ray is kept off the network: no dashboard, usage statistics off (``RAY_USAGE_STATS_ENABLED=0``).
+A local Ray's workers are children of this process and inherit its ``nice`` level.
+
+``fastunc sweep SCENE... --seeds N --out DIR`` runs the pipeline on every scene with every seed
+(``DIR/<scene>/s<seed>/``, the seed set in every stage that draws random numbers) and keeps
+``DIR/sweep.md`` and ``DIR/sweep.json`` (localization per scene and net, mean ± std over seeds)
+up to date as pipelines finish.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import logging
+import math
+import os
+import socket
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .io import atomic_write_json, atomic_write_text
+
+__all__ = ["Unit", "ENGINES", "MEMORY_GB", "check_units", "run_units", "ray_available", "pipeline_units",
+           "seed_settings", "add_engine_args", "engine_options", "register_cli"]
+
+log = logging.getLogger(__name__)
+
+ENGINES = ("auto", "ray", "serial")
+#: Memory a pipeline stage reserves under Ray (GB): its peak RSS on RedKitchen at downscale 2
+#: (docs/BENCHMARKS.md: fit 1.8 GB, E-SCRNet training about 1 GB) with a margin.  Ray only counts
+#: reservations; a unit that needs more is not stopped, but a node is not filled past its memory.
+MEMORY_GB: dict[str, float] = {"scene": 1.0, "fit": 2.5, "candidates": 1.5, "render": 2.5, "scr": 1.5, "select": 2.0,
+                               "finetune": 2.0, "control": 1.5, "localize": 1.5, "report": 1.0}
+#: Object store of a local Ray: units pass small dicts; their data goes through the run folders.
+_OBJECT_STORE_BYTES = 200 * 2**20
+#: Tries of a local Ray start: Ray gives its processes 30 s to come up, which a machine busy with
+#: other work at a better nice level does not always grant (measured here at load 10-16 on 2 cores).
+_START_TRIES = 3
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One unit of work: ``fn(*args, inputs)`` once the units named in ``deps`` are done.
+
+    ``inputs`` maps each dependency's name to its result.  ``fn`` must be a module-level function
+    (Ray ships it to workers) and its result small and picklable (it goes back to the driver).
+    """
+
+    name: str  # unique in its sweep
+    fn: Callable[..., Any]
+    args: tuple = ()
+    deps: tuple[str, ...] = ()  # names of units listed before this one
+    cpus: int = 1  # threads it runs on = CPUs it reserves under Ray
+    memory_gb: float = 1.0  # memory it reserves under Ray
+
+
+def check_units(units: list[Unit]) -> None:
+    """Raise ValueError unless names are unique, every dependency comes earlier in the list (the
+    serial order is the list order) and every unit needs at least one CPU and some memory."""
+    seen: set[str] = set()
+    for u in units:
+        if u.name in seen:
+            raise ValueError(f"units: the name {u.name!r} is used twice")
+        missing = [d for d in u.deps if d not in seen]
+        if missing:
+            raise ValueError(f"units: {u.name!r} depends on {missing}, which are not listed before it")
+        if int(u.cpus) != u.cpus or u.cpus < 1:
+            raise ValueError(f"units: {u.name!r}: cpus must be a positive integer, got {u.cpus}")
+        if not u.memory_gb > 0:
+            raise ValueError(f"units: {u.name!r}: memory_gb must be > 0, got {u.memory_gb}")
+        seen.add(u.name)
+
+
+def _say(msg: str) -> None:
+    print(f"[sweep] {msg}", file=sys.stderr, flush=True)
+
+
+def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool) -> dict:
+    """Run one unit with ``cpus`` threads; returns its result with where and how long it ran."""
+    import torch
+
+    if in_worker:  # Taichi reads it at its (once per process) initialisation
+        os.environ["FASTUNC_THREADS"] = str(int(cpus))
+    torch.set_num_threads(int(cpus))
+    t0 = time.perf_counter()
+    result = fn(*args, inputs)
+    return {"result": result, "seconds": time.perf_counter() - t0, "pid": os.getpid(), "host": socket.gethostname()}
+
+
+def ray_available() -> bool:
+    """True if Ray can be imported (the ``cluster`` extra is installed)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_units(units: list[Unit], *, engine: str = "serial", address: str | None = None, cpus: int | None = None,
+              retries: int = 3, on_done: Callable[[Unit, Any, dict], None] | None = None,
+              progress: Callable[[str], None] = _say) -> dict[str, Any]:
+    """Run every unit, each after its dependencies; returns ``{name: result}``.
+
+    Args:
+        units: the sweep (see :func:`check_units`); serially they run in this order.
+        engine: ``"serial"``, ``"ray"`` or ``"auto"`` (Ray if installed, else serial; a local Ray that
+            fails to start falls back to serial with a warning).
+        address: a running Ray cluster to join (``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"``);
+            ``None`` starts a local Ray in this process.  Only with the Ray engine.
+        cpus: CPUs of the local Ray (default: the cores this process may use).
+        retries: Ray retries of a unit whose worker died (its outputs make the retry resume).
+        on_done: called in this process as ``on_done(unit, result, info)`` when a unit finishes
+            (``info``: ``seconds``, ``pid``, ``host`` of the run).
+        progress: one line per event.
+
+    Raises:
+        ValueError: bad arguments or units (naming them); a unit's own exception is re-raised (under
+        Ray after the units still running are cancelled: their outputs resume on the next run).
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
+    if cpus is not None and (int(cpus) != cpus or cpus < 1):
+        raise ValueError(f"cpus: must be a positive integer, got {cpus}")
+    if int(retries) != retries or retries < 0:
+        raise ValueError(f"retries: must be an integer >= 0, got {retries}")
+    check_units(units)
+    on_done = on_done or (lambda u, r, i: None)
+    if engine == "auto":
+        engine = "ray" if ray_available() else "serial"
+        if engine == "serial" and address:
+            raise ValueError("address: needs Ray, which is not installed (pip install 'fastunc[cluster]')")
+    if engine == "serial":
+        if address:
+            raise ValueError("address: only with the Ray engine")
+        return _run_serial(units, on_done, progress)
+    if not ray_available():
+        raise ValueError("engine 'ray': Ray is not installed (pip install 'fastunc[cluster]')")
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        try:
+            start_ray(address=address, cpus=cpus, progress=progress)
+        except Exception as e:  # noqa: BLE001 - Ray raises plain Exception on a failed start
+            if address or engine != "auto":
+                raise
+            progress(f"warning: a local Ray did not start ({type(e).__name__}: {e}); running serially")
+            return _run_serial(units, on_done, progress)
+        started = True
+    try:
+        return _run_ray(units, on_done, progress, retries)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_serial(units: list[Unit], on_done, progress) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    for u in units:
+        out = _execute(u.fn, u.args, {d: results[d] for d in u.deps}, u.cpus, in_worker=False)
+        results[u.name] = out["result"]
+        on_done(u, out["result"], out)
+    return results
+
+
+def start_ray(address: str | None = None, cpus: int | None = None, progress: Callable[[str], None] = _say,
+              tries: int = _START_TRIES) -> dict:
+    """``ray.init`` without the network: a local Ray on ``cpus`` cores (default: the cores this process
+    may use), tried up to ``tries`` times, or, with ``address``, a running cluster.  Returns
+    ``ray.cluster_resources()``."""
+    import ray
+
+    from .kernels.runtime import available_cores
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    kw = dict(include_dashboard=False, log_to_driver=True, logging_level=logging.WARNING)
+    t0 = time.perf_counter()
+    if address:
+        ray.init(address=address, **kw)
+    else:
+        for attempt in range(1, tries + 1):
+            try:
+                ray.init(num_cpus=int(cpus or available_cores()), object_store_memory=_OBJECT_STORE_BYTES, **kw)
+                break
+            except Exception as e:  # noqa: BLE001 - Ray raises plain Exception when its processes start too slowly
+                ray.shutdown()
+                if attempt == tries:
+                    raise
+                progress(f"ray: the local start failed ({e}); trying again ({attempt + 1}/{tries})")
+    res = ray.cluster_resources()
+    progress(f"ray: {'joined ' + address if address else 'local'}: {res.get('CPU', 0):.0f} CPUs, "
+             f"{res.get('memory', 0) / 2**30:.1f} GB, {len(ray.nodes())} node(s), started in "
+             f"{time.perf_counter() - t0:.1f} s")
+    return res
+
+
+def _check_fits(units: list[Unit]) -> None:
+    import ray
+
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    for u in units:
+        if not any(r.get("CPU", 0) >= u.cpus and r.get("memory", 0) >= u.memory_gb * 2**30 for r in nodes):
+            best = max(nodes, key=lambda r: r.get("CPU", 0)) if nodes else {}
+            raise ValueError(f"unit {u.name!r} needs {u.cpus} CPUs and {u.memory_gb:g} GB; the largest node has "
+                             f"{best.get('CPU', 0):.0f} CPUs and {best.get('memory', 0) / 2**30:.1f} GB (give the "
+                             "local Ray more --cpus, or set FASTUNC_THREADS / the stage's threads lower)")
+
+
+def _by_value(units: list[Unit]) -> None:
+    """Functions of modules a worker cannot import (a script, a test) travel by value."""
+    from ray import cloudpickle
+
+    for u in units:
+        mod = u.fn.__module__
+        if mod != "__main__" and mod.split(".")[0] != "fastunc" and mod in sys.modules:
+            cloudpickle.register_pickle_by_value(sys.modules[mod])
+
+
+def _run_ray(units: list[Unit], on_done, progress, retries: int) -> dict[str, Any]:
+    import ray
+
+    _check_fits(units)
+    _by_value(units)
+    task = ray.remote(_execute)
+    results: dict[str, Any] = {}
+    todo, pending = list(units), {}
+    while todo or pending:
+        for u in [u for u in todo if all(d in results for d in u.deps)]:
+            todo.remove(u)
+            ref = task.options(name=u.name, num_cpus=u.cpus, memory=int(u.memory_gb * 2**30), max_retries=retries,
+                               retry_exceptions=False).remote(u.fn, u.args, {d: results[d] for d in u.deps},
+                                                              u.cpus, True)
+            pending[ref] = u
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        u = pending.pop(ready[0])
+        try:
+            out = ray.get(ready[0])
+        except BaseException:
+            progress(f"{u.name}: failed; cancelling the {len(pending)} unit(s) still running")
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        results[u.name] = out["result"]
+        on_done(u, out["result"], out)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------
+# the pipeline's stages as units
+
+
+def _stage_unit(cfg, stage: str, redo: tuple[str, ...], invocation: str, progress, inputs: dict) -> dict:
+    from .pipeline import run_stage
+
+    ran = {r["stage"] for r in inputs.values() if isinstance(r, dict) and r.get("ran")}
+    t0 = time.perf_counter()
+    did = run_stage(cfg, stage, ran=ran, redo=redo, progress=progress, invocation=invocation)
+    return {"stage": stage, "ran": did, "seconds": time.perf_counter() - t0}
+
+
+def _report_unit(cfg, inputs: dict) -> dict:
+    from .pipeline import write_report
+
+    stages = [r for r in inputs.values() if isinstance(r, dict) and "stage" in r]
+    return write_report(cfg, {r["stage"] for r in stages if r.get("ran")},
+                        float(sum(r.get("seconds", 0.0) for r in stages)))
+
+
+def demo_scene_unit(run: str, progress, inputs: dict) -> dict:
+    """Unit: the demo scene in ``RUN/scene`` (generated if absent: :func:`fastunc.pipeline.ensure_demo_scene`)."""
+    from .pipeline import ensure_demo_scene
+
+    return {"stage": "scene", "ran": ensure_demo_scene(run, progress)}
+
+
+def _stage_cpus(stage: str, configs: dict) -> int:
+    from .kernels.runtime import num_threads
+
+    c = configs[stage]
+    if stage in ("fit", "candidates", "render"):  # Taichi kernels: all the threads it is allowed
+        return num_threads()
+    if stage == "localize":
+        return max(int(lc.threads) for lc in c.values())
+    return int(c.threads) if c is not None else 1  # control off: a marker only
+
+
+def pipeline_units(cfg, *, prefix: str = "", after: tuple[str, ...] = (), redo: tuple[str, ...] = (),
+                   progress: Callable[[str], None] | None = None, invocation: str | None = None) -> list[Unit]:
+    """The stages of one pipeline run (:data:`fastunc.pipeline.STAGES`), then its report, as units.
+
+    Prepares the run folder (:func:`fastunc.pipeline.prepare_run`: validation, ``pipeline.json``).
+    Unit names are ``PREFIX + stage`` and ``PREFIX + "report"`` (the report unit's result is the report
+    dict); every unit also waits for the units in ``after`` (e.g. the one that makes the scene).
+    Each stage follows :func:`fastunc.pipeline.run_stage`'s rules, so a run folder resumes the same
+    whether it was started serially, by ``fastunc pipeline`` or here.
+    """
+    from .pipeline import STAGES, _say as pipeline_say, prepare_run, stage_configs
+
+    prepare_run(cfg, redo)
+    configs = stage_configs(cfg)
+    invocation = invocation or uuid.uuid4().hex
+    progress = progress or pipeline_say
+    units = [Unit(prefix + stage, _stage_unit, (cfg, stage, tuple(redo), invocation, progress),
+                  deps=tuple(after) + tuple(prefix + d for d in deps), cpus=_stage_cpus(stage, configs),
+                  memory_gb=MEMORY_GB[stage]) for stage, deps in STAGES.items()]
+    units.append(Unit(prefix + "report", _report_unit, (cfg,), deps=tuple(after) + tuple(prefix + s for s in STAGES),
+                      memory_gb=MEMORY_GB["report"]))
+    return units
+
+
+def seed_settings(seed: int) -> dict:
+    """Pipeline settings that seed every stage that draws random numbers (finetuning inherits [scr]'s)."""
+    return {s: {"seed": int(seed)} for s in ("fit", "candidates", "scr", "select", "localize")}
+
+
+# ----------------------------------------------------------------------------------------------
+# fastunc sweep: scenes x seeds
+
+
+#: Columns of ``sweep.md``: summary key, header, digits.
+_COLUMNS = (("acc_5cm_5deg", "% < 5 cm, 5°", 1), ("acc_10cm_10deg", "% < 10 cm, 10°", 1),
+            ("median_t_cm", "median (cm)", 2), ("median_r_deg", "median (°)", 2), ("mean_coord_l1_m", "coord L1 (m)", 3))
+
+
+def _mean_std(values: list, digits: int) -> str:
+    """Mean ± std (ddof 0) of the finite values; just the value for one, ``n/a`` for none."""
+    v = np.array([x for x in values if x is not None], np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "n/a"
+    return f"{v.mean():.{digits}f}" + (f" ± {v.std():.{digits}f}" if v.size > 1 else "")
+
+
+def sweep_markdown(res: dict) -> str:
+    """``sweep.md`` from ``sweep.json``'s layout: ``scenes[scene][seed] = report results``."""
+    lines = ["# fastunc sweep", "", "Localization on the test split per scene and net: mean ± std over the seeds "
+             "done so far (`seeds` column); per-seed values in `sweep.json`, each run's report in "
+             "`<scene>/s<seed>/report.md`.", "",
+             "| scene | model | seeds | " + " | ".join(h for _, h, _ in _COLUMNS) + " |",
+             "| --- | --- | ---: | " + " | ".join("---:" for _ in _COLUMNS) + " |"]
+    for scene, by_seed in res["scenes"].items():
+        models: dict[str, list[dict]] = {}
+        for results in by_seed.values():
+            for r in results:
+                models.setdefault(r["model"], []).append(r["summary"])
+        for model, sums in models.items():
+            cells = [_mean_std([s.get(k) for s in sums], d) for k, _, d in _COLUMNS]
+            lines.append(f"| {scene} | {model} | {len(sums)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+class Sweep:
+    """Scenes x seeds of the pipeline in ``out``; ``results`` is what ``sweep.json`` holds."""
+
+    def __init__(self, base, scenes: dict[str, str], seeds: int, out, demo: bool = False):
+        """``base``: a PipelineConfig whose scene and out are replaced per run; ``scenes``: name -> folder."""
+        self.out, self.demo = Path(out), demo
+        self.results = {"seeds": seeds, "scenes": {name: {} for name in scenes}}
+        self.configs = {(name, seed): base.merged({"scene": str(scene), "out": str(self.out / name / f"s{seed}"),
+                                                   **seed_settings(seed)}).validate()
+                        for name, scene in scenes.items() for seed in range(seeds)}
+
+    def units(self, redo: tuple[str, ...] = ()) -> list[Unit]:
+        units = [Unit("demo/scene", demo_scene_unit, (str(self.out / "demo"), _say), memory_gb=MEMORY_GB["scene"])] \
+            if self.demo else []
+        after = ("demo/scene",) if self.demo else ()
+        for (name, seed), cfg in self.configs.items():
+            units += pipeline_units(cfg, prefix=f"{name}/s{seed}/", after=after, redo=redo,
+                                    progress=functools.partial(_tagged, f"{name}/s{seed}"))
+        return units
+
+    def on_done(self, unit: Unit, result, info: dict) -> None:
+        """``run_units``' callback: a finished report goes into the tables, which are rewritten."""
+        _say(f"{unit.name}: finished in {info['seconds']:.1f} s (pid {info['pid']} on {info['host']})")
+        parts = unit.name.split("/")  # scene/s<seed>/<stage>, or the demo's demo/scene
+        if len(parts) == 3 and parts[2] == "report":
+            self.results["scenes"][parts[0]][parts[1]] = result["results"]
+            self.save()
+
+    def save(self) -> None:
+        atomic_write_json(self.out / "sweep.json", self.results)
+        atomic_write_text(self.out / "sweep.md", sweep_markdown(self.results))
+
+
+def _tagged(tag: str, msg: str) -> None:
+    print(f"[{tag}] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_engine_args(p: argparse.ArgumentParser) -> None:
+    """``--engine``, ``--address``, ``--cpus``, ``--retries`` (also used by scripts/reproduce_tables.py)."""
+    g = p.add_argument_group("engine (Ray: pip install 'fastunc[cluster]')")
+    g.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="auto (default): Ray when installed, on a local Ray on this machine's cores, else serial")
+    g.add_argument("--address", help="join this running Ray cluster (HOST:PORT, ray://HOST:PORT or auto); every "
+                   "node must see the output folder at the same path")
+    g.add_argument("--cpus", type=int, help="CPUs of the local Ray (default: this machine's cores)")
+    g.add_argument("--retries", type=int, default=3, help="retries of a unit whose worker died (default 3)")
+
+
+def engine_options(args) -> dict:
+    """``run_units`` keyword arguments from :func:`add_engine_args`' flags (errors name the flag)."""
+    if args.cpus is not None and args.cpus < 1:
+        raise ValueError(f"--cpus: must be >= 1, got {args.cpus}")
+    if args.retries < 0:
+        raise ValueError(f"--retries: must be >= 0, got {args.retries}")
+    if args.address and args.engine == "serial":
+        raise ValueError("--address: only with --engine ray or auto")
+    if args.address and args.cpus is not None:
+        raise ValueError("--cpus: sets a local Ray's CPUs; a cluster joined with --address has its own")
+    if args.engine == "ray" and not ray_available():
+        raise ValueError("--engine ray: Ray is not installed (pip install 'fastunc[cluster]')")
+    return {"engine": args.engine, "address": args.address, "cpus": args.cpus, "retries": args.retries}
+
+
+def _scene_names(scenes: list[str]) -> dict[str, str]:
+    names: dict[str, str] = {}
+    for s in scenes:
+        if not Path(s).is_dir():
+            raise ValueError(f"SCENE {s}: not a folder")
+        name = Path(s).resolve().name
+        if name in names:
+            raise ValueError(f"SCENE: {names[name]} and {s} have the same folder name {name!r}; their runs would share "
+                             "OUT/<name>")
+        names[name] = s
+    return names
+
+
+def _sweep_cli(args) -> int:
+    from .pipeline import DEMO_SETTINGS, PipelineConfig, _file_config, _flags
+
+    if args.seeds < 1:
+        raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
+    if bool(args.scenes) == bool(args.demo):
+        raise ValueError("give SCENE folders or --demo (not both)")
+    engine = engine_options(args)
+    file_cfg = _file_config(args.config)
+    bad = sorted({"scene", "out"} & set(file_cfg))
+    if bad:
+        raise ValueError(f"{args.config}: {bad} are set by the sweep (SCENE..., --out)")
+    PipelineConfig.from_dict(file_cfg, where=args.config or "config")  # unknown keys fail here, naming the file
+    base = PipelineConfig().merged(DEMO_SETTINGS if args.demo else {}).merged(file_cfg).merged(_flags(args))
+    out = Path(args.out)
+    scenes = {"demo": str(out / "demo" / "scene")} if args.demo else _scene_names(args.scenes)
+    sweep = Sweep(base, scenes, args.seeds, out, demo=args.demo)
+    t0 = time.perf_counter()
+    units = sweep.units(redo=tuple(args.redo or ()))
+    _say(f"{len(units)} units: {len(scenes)} scene(s) x {args.seeds} seed(s) into {out}")
+    run_units(units, on_done=sweep.on_done, **engine)
+    print((out / "sweep.md").read_text())
+    print(f"sweep: {time.perf_counter() - t0:.0f} s; tables: {out / 'sweep.md'}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    from .pipeline import STAGES
+
+    p = sub.add_parser("sweep", help="the pipeline on several scenes x seeds, as Ray tasks (or serially), with a "
+                       "table over seeds",
+                       description="Run the pipeline on every SCENE with seeds 0..N-1 into OUT/<scene>/s<seed>/; "
+                       "OUT/sweep.md and sweep.json are rewritten as pipelines finish. Each stage is a unit: on Ray "
+                       "it is a task reserving its CPUs and memory, retried (and resumed) if its worker dies; "
+                       "without Ray the stages run one after another. See fastunc/sweep.py.")
+    p.add_argument("scenes", nargs="*", metavar="SCENE", help="scene folders")
+    p.add_argument("--demo", action="store_true", help="the built-in demo scene (OUT/demo/scene) with the demo settings")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per scene (default 1)")
+    p.add_argument("--every", type=int, help="few-view: every K-th training frame")
+    p.add_argument("-k", dest="k", type=int, help="rendered views to select")
+    p.add_argument("--downscale", type=int, help="image downscale of U-NeRF and E-SCRNet")
+    p.add_argument("--config", help="pipeline settings (JSON or TOML, as fastunc pipeline --config)")
+    p.add_argument("--redo", action="append", choices=list(STAGES), metavar="STAGE",
+                   help="run this stage again in every run even if complete (repeatable)")
+    add_engine_args(p)
+    p.set_defaults(func=_sweep_cli)

@@ -1,0 +1,243 @@
+"""fastunc.sweep: units and their order, the serial engine, errors; under Ray (skipped when it is not
+installed): two worker processes in parallel, a worker killed mid-unit retried and resumed, and the
+paper tables of a tiny run on Ray, with a worker killed mid-finetuning, equal to the serial run's."""
+
+import importlib.util
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from fastunc import sweep as sw
+from fastunc.cli import main
+from fastunc.demo_scene import make_demo_scene
+from fastunc.pipeline import STAGES, PipelineConfig
+from fastunc.sweep import Unit, check_units, run_units
+from test_pipeline import TINY
+
+needs_ray = pytest.mark.skipif(not sw.ray_available(), reason="Ray is not installed (pip install 'fastunc[cluster]')")
+
+_SPEC = importlib.util.spec_from_file_location("reproduce_tables",
+                                               Path(__file__).resolve().parents[1] / "scripts" / "reproduce_tables.py")
+rt = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(rt)
+
+#: Summary keys that are wall times: they differ between any two runs, serial or not.
+TIMING_KEYS = ("ransac_ms_mean", "query_ms_mean")
+
+
+# units of module-level functions (Ray ships them to its workers by value: this module is not importable there)
+
+def _add(a, inputs):
+    return a + sum(inputs.values())
+
+
+def _stamp(seconds, inputs):
+    t0 = time.time()
+    time.sleep(seconds)
+    return {"pid": os.getpid(), "start": t0, "end": time.time()}
+
+
+def _dies_once(flag, value, inputs):
+    """SIGKILL this worker the first time (``flag`` records the dead worker's pid), then return ``value``."""
+    if not os.path.exists(flag):
+        Path(flag).write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return value
+
+
+def _dies_after_first_checkpoint(flag, fn, *args):
+    """Wrap a unit: the first time, SIGKILL this worker right after its training wrote its first
+    mid-run checkpoint (what a killed or OOM-killed worker leaves behind)."""
+    import fastunc.scr_train as st
+
+    *args, inputs = args
+    if not os.path.exists(flag):
+        real = st.save_checkpoint
+
+        def save_then_die(path, payload):
+            real(path, payload)
+            if not payload.get("final"):
+                Path(flag).write_text(str(os.getpid()))
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        st.save_checkpoint = save_then_die
+    return fn(*args, inputs)
+
+
+def test_units_are_checked():
+    with pytest.raises(ValueError, match="'a' is used twice"):
+        check_units([Unit("a", _add, (1,)), Unit("a", _add, (1,))])
+    with pytest.raises(ValueError, match=r"'b' depends on \['c'\]"):
+        check_units([Unit("b", _add, (1,), deps=("c",)), Unit("c", _add, (1,))])
+    with pytest.raises(ValueError, match="cpus"):
+        check_units([Unit("a", _add, (1,), cpus=0)])
+    with pytest.raises(ValueError, match="engine"):
+        run_units([], engine="dask")
+    with pytest.raises(ValueError, match="address: only with the Ray engine"):
+        run_units([], engine="serial", address="127.0.0.1:6379")
+
+
+def test_serial_engine_runs_in_list_order_with_the_dependencies_results():
+    units = [Unit("a", _add, (1,)), Unit("b", _add, (10,), deps=("a",)), Unit("c", _add, (100,), deps=("a", "b"))]
+    seen = []
+    res = run_units(units, engine="serial", on_done=lambda u, r, info: seen.append((u.name, r, info["pid"])))
+    assert res == {"a": 1, "b": 11, "c": 112}
+    assert seen == [("a", 1, os.getpid()), ("b", 11, os.getpid()), ("c", 112, os.getpid())]
+
+
+def test_without_ray_auto_is_serial_and_ray_is_refused(monkeypatch):
+    monkeypatch.setattr(sw, "ray_available", lambda: False)
+    assert run_units([Unit("a", _add, (1,))], engine="auto") == {"a": 1}
+    with pytest.raises(ValueError, match=r"pip install 'fastunc\[cluster\]'"):
+        run_units([Unit("a", _add, (1,))], engine="ray")
+    with pytest.raises(ValueError, match="address: needs Ray"):
+        run_units([Unit("a", _add, (1,))], engine="auto", address="auto")
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_demo_scene(tmp_path_factory.mktemp("sweep") / "scene", width=64, height=48, n_train=12, n_test=3,
+                           supersample=1)
+
+
+def test_pipeline_units_follow_the_stages_and_seed_every_stage(scene, tmp_path):
+    base = PipelineConfig.from_dict(TINY)
+    s = sw.Sweep(base, {"a": str(scene), "b": str(scene)}, 2, tmp_path / "sw")
+    units = s.units()
+    assert len(units) == 2 * 2 * (len(STAGES) + 1)
+    by = {u.name: u for u in units}
+    assert by["b/s1/select"].deps == ("b/s1/render", "b/s1/scr")
+    assert by["a/s0/report"].deps == tuple(f"a/s0/{st}" for st in STAGES)
+    assert by["a/s0/scr"].cpus == TINY["scr"]["threads"] and by["a/s0/fit"].memory_gb == sw.MEMORY_GB["fit"]
+    cfg = s.configs[("b", 1)]
+    assert cfg.out == str(tmp_path / "sw" / "b" / "s1") and cfg.fit["seed"] == cfg.scr["seed"] == cfg.select["seed"] == 1
+    assert cfg.fit["iters"] == TINY["fit"]["iters"]  # the base settings are kept under the seed
+    assert (tmp_path / "sw" / "b" / "s1" / "pipeline.json").is_file()  # prepared for the workers
+    md = sw.sweep_markdown({"scenes": {"a": {"0": [{"model": "E-SCRNet", "summary": {"acc_5cm_5deg": 10.0}}],
+                                             "1": [{"model": "E-SCRNet", "summary": {"acc_5cm_5deg": 20.0}}]}}})
+    assert "| a | E-SCRNet | 2 | 15.0 ± 5.0 | n/a |" in md
+
+
+def test_sweep_cli_builds_scenes_x_seeds_and_writes_the_table(scene, tmp_path, monkeypatch, capsys):
+    seen = {}
+
+    def fake_run_units(units, on_done, **engine):  # every report "finishes" with a made-up result row
+        seen["units"], seen["engine"] = units, engine
+        for i, u in enumerate(u for u in units if u.name.endswith("/report")):
+            on_done(u, {"results": [{"model": "E-SCRNet", "summary": {"acc_5cm_5deg": 10.0 * (i + 1)}}]},
+                    {"seconds": 1.0, "pid": 1, "host": "h"})
+
+    monkeypatch.setattr(sw, "run_units", fake_run_units)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "sw"
+    assert main(["sweep", str(scene), "--seeds", "2", "--out", str(out), "--config", str(cfg), "-k", "2",
+                 "--engine", "serial"]) == 0
+    assert seen["engine"] == {"engine": "serial", "address": None, "cpus": None, "retries": 3}
+    names = [u.name for u in seen["units"]]
+    assert names[:2] == ["scene/s0/fit", "scene/s0/candidates"] and "scene/s1/report" in names
+    cfg1 = seen["units"][names.index("scene/s1/fit")].args[0]
+    assert (cfg1.k, cfg1.fit["seed"], cfg1.fit["iters"]) == (2, 1, TINY["fit"]["iters"])  # flag, seed, file
+    assert "| scene | E-SCRNet | 2 | 15.0 ± 5.0 |" in capsys.readouterr().out
+    assert json.loads((out / "sweep.json").read_text())["scenes"]["scene"]["s1"][0]["summary"]["acc_5cm_5deg"] == 20.0
+
+
+def test_sweep_cli_errors(scene, tmp_path, capsys):
+    assert main(["sweep", "--out", str(tmp_path / "o")]) == 2
+    assert "SCENE folders or --demo" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--engine", "serial"]) == 2
+    assert "nope: not a folder" in capsys.readouterr().err
+    assert main(["sweep", str(scene), "--out", str(tmp_path / "o"), "--seeds", "0"]) == 2
+    assert "--seeds" in capsys.readouterr().err
+    assert main(["sweep", str(scene), "--out", str(tmp_path / "o"), "--engine", "serial", "--address", "x:1"]) == 2
+    assert "--address" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# Ray: one local Ray of 2 CPUs for the module (its start is the slow part)
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    import ray
+
+    load, cores = os.getloadavg()[0], os.cpu_count()
+    if load > 3 * cores:
+        # Ray gives its own processes a fixed 30 s to come up; at this load (measured: 10-16 on 2 cores,
+        # this run at nice 19) they take minutes and the start fails, whatever fastunc does
+        pytest.skip(f"machine overloaded (load average {load:.1f} on {cores} cores): a local Ray cannot start")
+    sw.start_ray(cpus=2, tries=2)
+    yield ray
+    ray.shutdown()
+
+
+@needs_ray
+def test_ray_runs_two_workers_at_once_and_retries_a_killed_one(ray_local, tmp_path):
+    flag = tmp_path / "killed"
+    units = [Unit("x", _stamp, (1.5,)), Unit("y", _stamp, (1.5,)), Unit("dies", _dies_once, (str(flag), 7)),
+             Unit("after", _add, (1,), deps=("dies", "x"))]
+    infos = {}
+    res = run_units(units, engine="ray", on_done=lambda u, r, info: infos.setdefault(u.name, info))
+    x, y = res["x"], res["y"]
+    assert x["pid"] != y["pid"] and x["start"] < y["end"] and y["start"] < x["end"]  # in parallel
+    assert x["pid"] != os.getpid()
+    assert res["dies"] == 7 and res["after"] == 8
+    assert infos["dies"]["pid"] != int(flag.read_text())  # ran again in another worker
+    # a unit that fails on its own is not retried: its error comes back
+    with pytest.raises(ZeroDivisionError):
+        run_units([Unit("div", _div0)], engine="ray", retries=0)
+
+
+def _div0(inputs):
+    return 1 / 0
+
+
+def _tables(out: Path) -> tuple[dict, str]:
+    """tables.json's rows and info without the wall times, and the tables rendered from them."""
+    res = json.loads((out / "tables.json").read_text())
+    rows = {name: [{k: v for k, v in s.items() if k not in TIMING_KEYS} for s in per] for name, per in res["rows"].items()}
+    return {"rows": rows, "info": res["info"]}, rt.tables_markdown({"scene": res["scene"], "rows": rows,
+                                                                    "info": res["info"]})
+
+
+@needs_ray
+def test_tables_on_ray_with_a_killed_worker_equal_the_serial_tables(ray_local, scene, tmp_path):
+    # finetuning checkpoints every 5 of its 20 steps, so a worker can die in the middle of it
+    extra = {**TINY, "finetune": {"max_color_var": 10.0, "max_depth_var": 10.0, "min_opacity": 0.0, "ckpt_every": 5}}
+
+    def reproduction(out):
+        cfg = PipelineConfig(scene=str(scene), out=str(out / "pipeline")).merged(rt.SCENE_SETTINGS).merged(extra)
+        out.mkdir()
+        return rt.Reproduction(cfg.validate(), out, seeds=1)
+
+    serial = reproduction(tmp_path / "serial")
+    serial.run(engine="serial")
+
+    on_ray = reproduction(tmp_path / "ray")
+    flag = tmp_path / "killed"
+    units = [Unit(u.name, _dies_after_first_checkpoint, (str(flag), u.fn, *u.args), u.deps, u.cpus, u.memory_gb)
+             if u.name == "finetune" else u for u in on_ray.units()]
+    infos = {}
+
+    def on_done(u, r, info):
+        infos[u.name] = info
+        on_ray.on_done(u, r, info)
+
+    run_units(units, engine="ray", on_done=on_done)
+    assert flag.is_file(), "the worker was not killed"
+    assert infos["finetune"]["pid"] != int(flag.read_text())
+    marker = json.loads((tmp_path / "ray" / "pipeline" / "stages" / "finetune.json").read_text())
+    assert marker["resumed"] is True  # the retry continued from the dead worker's checkpoint
+    assert len({i["pid"] for i in infos.values()}) >= 2  # the work was spread over the workers
+    assert os.getpid() not in {i["pid"] for i in infos.values()}
+
+    s, s_md = _tables(tmp_path / "serial")
+    r, r_md = _tables(tmp_path / "ray")
+    assert set(s["rows"]) == {"escrnet", "escrnet_all", "escrnet_uncertain", "high", "control", "low", "random",
+                              "noprune", "scrnet", "scrnet_all"}
+    assert json.dumps(r, sort_keys=True) == json.dumps(s, sort_keys=True)
+    assert r_md == s_md and "(not run)" not in r_md
