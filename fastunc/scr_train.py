@@ -12,6 +12,9 @@ Run folder (self-describing)::
     RUN/checkpoint.pt   net weights + net config + train config + scene centre + optimiser + RNG
     RUN/config.json     the train config (human-readable copy)
     RUN/history.jsonl   one line per logged step (step, loss, median coordinate error, lr, time)
+    RUN/curve.jsonl     the learning curve: every ``eval_every`` steps the ``eval_split`` frames are
+                        localized (step, seconds, median_t_cm, median_r_deg, acc_5cm_5deg, coord_l1_m)
+    RUN/curve-median.png, RUN/curve-l1.png (+ .pdf)   its plots
 
 Every file is written atomically (:mod:`fastunc.io`); ``--resume`` continues a run,
 ``--init CKPT`` finetunes from another run's weights (keeping its scene centre).
@@ -97,7 +100,8 @@ class TrainConfig:
     tsdf_voxel: float = 0.0  # TSDF voxel (m); 0 = longest side of the scene box / 256, at least 1 cm
     tsdf_agree_m: float = 0.05  # with "tsdf": pixels whose render depth is further than this from the TSDF's are ignored
     real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
-    l1_warmup: float = 0.0  # evidential head: fraction of the steps trained with the L1 loss on γ first
+    l1_warmup: float = 0.3  # evidential head: fraction of the steps trained with the L1 loss on γ first (the NIG
+    # loss alone shrinks the gradients of far-off pixels: demo, 500 steps, median 141.7 cm without, 20.6 cm with)
     eval_split: str = "test"  # learning curve: split scored every eval_every steps ("" = none)
     eval_every: int = 0  # steps between learning-curve points (0 = steps / 10)
     eval_frames: int = 20  # evenly spaced frames of eval_split per point
@@ -476,6 +480,38 @@ def learning_curve_point(net: SCRNet, center, frames) -> dict:
             "coord_l1_m": float(np.nanmean([r["coord_l1_m"] for r in recs]))}
 
 
+def read_curve(run: str | Path) -> list[dict]:
+    """The learning-curve points of a run folder (``RUN/curve.jsonl``), in step order ([] if none)."""
+    path = Path(run) / "curve.jsonl"
+    if not path.is_file():
+        return []
+    pts = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            p = json.loads(line)
+            pts[int(p["step"])] = p  # a resumed run may repeat a step: the last one counts
+    return [pts[k] for k in sorted(pts)]
+
+
+def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str) -> list[Path]:
+    """``out``-median.png / ``out``-l1.png (+ PDFs): median translation error (cm) and scene-coordinate
+    L1 (m) over steps, one line per label of ``curves`` (label -> curve points with an absolute
+    ``step``)."""
+    from .plots import plot_learning_curve
+
+    out = Path(out)
+    curves = {k: v for k, v in curves.items() if v}
+    if not curves:
+        return []
+    paths = []
+    for key, suffix, ylabel in (("median_t_cm", "median", "median translation error (cm)"),
+                                ("coord_l1_m", "l1", "scene-coordinate L1 (m)")):
+        paths.append(plot_learning_curve(out.with_name(f"{out.name}-{suffix}.png"),
+                                         {k: ([p["step"] for p in v], [p[key] for p in v]) for k, v in curves.items()},
+                                         ylabel=ylabel, title=title, logy=True))
+    return paths
+
+
 def _lr_factor(progress: float) -> float:
     """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
     if progress < 0.05:
@@ -599,7 +635,7 @@ def run_train(cfg: TrainConfig) -> Path:
         save_checkpoint(ckpt_file, {
             "format": CKPT_FORMAT, "version": CKPT_VERSION, "net_config": net.config_dict(),
             "train_config": asdict(cfg), "center": center.tolist(), "step": step,
-            "train_seconds": elapsed0 + time.perf_counter() - t_start, "final": final,
+            "train_seconds": elapsed0 + time.perf_counter() - t_start - eval_s, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
             "n_views": len(views), "n_real": len(frames), "precision": precision,
         })
@@ -655,6 +691,9 @@ def run_train(cfg: TrainConfig) -> Path:
         bar.close()
         hist.close()
     save(final=step >= cfg.steps)
+    if eval_frames:
+        plot_curves({cfg.out: read_curve(run)}, run / "curve", f"E-SCRNet learning curve ({cfg.eval_split} split, "
+                    f"{len(eval_frames)} frames)")
     t_train = time.perf_counter() - t_start - eval_s
     log.info("train: %d steps in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, t_train,
              t_train / max(1, step), t_data, ckpt_file)

@@ -82,8 +82,15 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert all(s["seconds"] > 0 for s in report["stages"])
     md = (out / "report.md").read_text()
     assert "| E-SCRNet finetuned |" in md and "Wall time per stage" in md
-    for f in ("cdf.png", "trajectory.png", "selected_views.png"):
+    for f in ("cdf.png", "trajectory.png", "selected_views.png", "learning_curve-median.png", "learning_curve-l1.png"):
         assert (out / "figures" / f).is_file(), f
+    # the method's own comparison, from the localization summaries
+    by = {r["net"]: r["summary"] for r in report["results"]}
+    cmp = report["comparison"]
+    assert cmp["views_minus_control_median_cm"] == by["finetuned"]["median_t_cm"] - by["control"]["median_t_cm"]
+    assert cmp["views_minus_control_acc10"] == by["finetuned"]["acc_10cm_10deg"] - by["control"]["acc_10cm_10deg"]
+    assert cmp["control_minus_base_median_cm"] == by["control"]["median_t_cm"] - by["real"]["median_t_cm"]
+    assert "**Views vs control**" in md and "Plateau check" in md
     assert json.loads((out / "report.json").read_text())["results"][2]["model"] == "E-SCRNet finetuned"
     ft = json.loads((out / "finetune" / "config.json").read_text())
     assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
