@@ -172,7 +172,8 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
     started = False
     if not ray.is_initialized():
         try:
-            start_ray(address=address, cpus=cpus, progress=progress)
+            # auto: one try, then the serial path (same results) rather than minutes of retries
+            start_ray(address=address, cpus=cpus, progress=progress, tries=_START_TRIES if engine == "ray" else 1)
         except Exception as e:  # noqa: BLE001 - Ray raises plain Exception on a failed start
             if address or engine != "auto":
                 raise
