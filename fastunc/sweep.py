@@ -157,6 +157,7 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
         raise ValueError(f"retries: must be an integer >= 0, got {retries}")
     check_units(units)
     on_done = on_done or (lambda u, r, i: None)
+    asked = engine
     if engine == "auto":
         engine = "ray" if ray_available() else "serial"
         if engine == "serial" and address:
@@ -173,9 +174,9 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
     if not ray.is_initialized():
         try:
             # auto: one try, then the serial path (same results) rather than minutes of retries
-            start_ray(address=address, cpus=cpus, progress=progress, tries=_START_TRIES if engine == "ray" else 1)
+            start_ray(address=address, cpus=cpus, progress=progress, tries=1 if asked == "auto" else _START_TRIES)
         except Exception as e:  # noqa: BLE001 - Ray raises plain Exception on a failed start
-            if address or engine != "auto":
+            if address or asked != "auto":
                 raise
             progress(f"warning: a local Ray did not start ({type(e).__name__}: {e}); running serially")
             return _run_serial(units, on_done, progress)

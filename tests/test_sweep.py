@@ -98,6 +98,27 @@ def test_without_ray_auto_is_serial_and_ray_is_refused(monkeypatch):
         run_units([Unit("a", _add, (1,))], engine="auto", address="auto")
 
 
+@needs_ray
+def test_auto_runs_serially_when_a_local_ray_does_not_start(monkeypatch):
+    import ray
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already running in this process")
+    tries = []
+
+    def no_start(**kw):  # what ray.init raises when its processes come up too slowly
+        tries.append(kw["tries"])
+        raise Exception("The current node timed out during startup.")
+
+    monkeypatch.setattr(sw, "start_ray", no_start)
+    lines = []
+    assert run_units([Unit("a", _add, (1,))], engine="auto", progress=lines.append) == {"a": 1}
+    assert tries == [1] and "running serially" in lines[-1]
+    with pytest.raises(Exception, match="timed out"):  # asked for Ray: no fallback, three tries
+        run_units([Unit("a", _add, (1,))], engine="ray")
+    assert tries == [1, sw._START_TRIES]
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return make_demo_scene(tmp_path_factory.mktemp("sweep") / "scene", width=64, height=48, n_train=12, n_test=3,
