@@ -25,6 +25,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.localize",
     "fastunc.select",
     "fastunc.pipeline",  # pipeline and demo
+    "fastunc.viewer",  # view (needs the viewer extra only when run)
+    "fastunc.scene_view",  # export
     "fastunc.sweep",  # scenes x seeds, serially or as Ray tasks
 )
 

@@ -63,6 +63,7 @@ from typing import Callable
 import numpy as np
 
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+from .viewer import view_hint
 
 __all__ = ["PipelineConfig", "STAGES", "STAGE_FUNCS", "DEMO_SETTINGS", "run_pipeline", "run_demo",
            "prepare_run", "run_stage", "ensure_demo_scene", "result_table", "register_cli"]
@@ -651,6 +652,7 @@ def _pipeline_cli(args) -> int:
     report = run_pipeline(cfg, redo=tuple(args.redo or ()))
     print(result_table(report))
     print(f"report: {Path(cfg.out) / 'report.md'}")
+    print(view_hint(cfg.out))
     return 0
 
 
@@ -662,6 +664,7 @@ def _demo_cli(args) -> int:
     print(result_table(report))
     print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
           f"report: {Path(args.out) / 'report.md'}")
+    print(view_hint(args.out))
     return 0
 
 
