@@ -638,10 +638,13 @@ def run_train(cfg: TrainConfig) -> Path:
             "train_seconds": elapsed0 + time.perf_counter() - t_start - eval_s, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
             "n_views": len(views), "n_real": len(frames), "precision": precision,
+            "batch_queues": [q.tolist() for q in batches.queues],  # a resumed run draws the same batches
         })
 
     t_start = time.perf_counter()
     batches = _BatchOrder(len(frames), len(views) - len(frames), cfg.batch_size, cfg.real_fraction)
+    if resume_ckpt is not None and len(resume_ckpt.get("batch_queues", [])) == len(batches.queues):
+        batches.queues = [np.asarray(q, np.int64) for q in resume_ckpt["batch_queues"]]
     eval_every = cfg.eval_every or max(1, cfg.steps // 10)
     eval_s = 0.0  # wall time of learning-curve points (not counted in the training time budget)
 

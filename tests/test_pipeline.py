@@ -4,6 +4,8 @@ changed settings touch, config files and bad input."""
 
 import json
 
+import numpy as np
+
 import pytest
 
 from fastunc import pipeline as pl
@@ -87,9 +89,12 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     # the method's own comparison, from the localization summaries
     by = {r["net"]: r["summary"] for r in report["results"]}
     cmp = report["comparison"]
-    assert cmp["views_minus_control_median_cm"] == by["finetuned"]["median_t_cm"] - by["control"]["median_t_cm"]
-    assert cmp["views_minus_control_acc10"] == by["finetuned"]["acc_10cm_10deg"] - by["control"]["acc_10cm_10deg"]
-    assert cmp["control_minus_base_median_cm"] == by["control"]["median_t_cm"] - by["real"]["median_t_cm"]
+    # (the tiny nets may fail every query: inf medians give NaN differences, which assert_equal matches)
+    np.testing.assert_equal(cmp["views_minus_control_median_cm"],
+                            by["finetuned"]["median_t_cm"] - by["control"]["median_t_cm"])
+    np.testing.assert_equal(cmp["views_minus_control_acc10"],
+                            by["finetuned"]["acc_10cm_10deg"] - by["control"]["acc_10cm_10deg"])
+    np.testing.assert_equal(cmp["control_minus_base_median_cm"], by["control"]["median_t_cm"] - by["real"]["median_t_cm"])
     assert "**Views vs control**" in md and "Plateau check" in md
     assert json.loads((out / "report.json").read_text())["results"][2]["model"] == "E-SCRNet finetuned"
     ft = json.loads((out / "finetune" / "config.json").read_text())

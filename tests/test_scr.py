@@ -384,3 +384,33 @@ def test_rendered_views_take_their_coordinates_from_the_tsdf(demo, tmp_path):
         ok = vt.weight > 0
         assert ok[:, 32:].mean() > 0.5
         assert np.median(np.linalg.norm(vt.coords[ok] - gt[ok], axis=-1)) < 0.01
+
+
+def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch):
+    """A run killed after its mid-run checkpoint and resumed ends bit-identical to an uninterrupted one
+    (the RNG and the batch queues of real and rendered views are checkpointed)."""
+    import fastunc.scr_train as st
+
+    sc = _write_render_dir(demo, tmp_path / "render")
+    assert sc.frames
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "full"), steps=10, seed=3, eval_split="",
+                      extra=[str(tmp_path / "render")], view_geometry="render",
+                      **{**TINY, "every": 5, "batch_size": 3, "ckpt_every": 4})
+    run_train(cfg)
+    real_save = st.save_checkpoint
+
+    def save_then_die(path, payload):
+        real_save(path, payload)
+        if not payload["final"]:
+            raise KeyboardInterrupt("killed after the first checkpoint")
+
+    monkeypatch.setattr(st, "save_checkpoint", save_then_die)
+    cut = replace(cfg, out=str(tmp_path / "cut"))
+    with pytest.raises(KeyboardInterrupt):
+        run_train(cut)
+    monkeypatch.setattr(st, "save_checkpoint", real_save)
+    assert load_checkpoint(tmp_path / "cut")[1]["step"] == 4
+    run_train(replace(cut, resume=True))
+    a, b = load_checkpoint(tmp_path / "full")[0].state_dict(), load_checkpoint(tmp_path / "cut")[0].state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)

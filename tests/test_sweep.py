@@ -32,7 +32,7 @@ TIMING_KEYS = ("ransac_ms_mean", "query_ms_mean")
 # units of module-level functions (Ray ships them to its workers by value: this module is not importable there)
 
 def _add(a, inputs):
-    return a + sum(inputs.values())
+    return a + sum(v for v in inputs.values() if isinstance(v, int))  # (a _stamp input is a dict)
 
 
 def _stamp(seconds, inputs):
