@@ -41,9 +41,10 @@ refused in the tables.  Command-line flags override the file.  Unless set, the c
 thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
-absent) with :data:`DEMO_SETTINGS`, sized to finish within 10 minutes on two cores (measured on the
-2-core dev machine, nearly idle: 7 min wall; fit 128 s, render 20 s, E-SCRNet 128 s, finetune and
-control 66 s each).
+absent) with :data:`DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its plateau
+(3000 steps, L1 warm-up) and both finetuning arms of 1000 steps — about 20 minutes on a 2-core AVX2
+host (estimated from the arms' step rate; docs/BENCHMARKS.md), over the earlier 10-minute budget,
+which the under-trained 1500-step base met but which made the views-vs-control comparison noise.
 """
 
 from __future__ import annotations
@@ -687,7 +688,7 @@ def register_cli(sub) -> None:
     _common(p)
     p.set_defaults(func=_pipeline_cli)
 
-    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 5 minutes on 2 cores)",
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 20 minutes on 2 AVX2 cores)",
                        description="Generate the demo scene into OUT/scene (if absent), run the pipeline on it "
                        "and print the result table.")
     d.add_argument("--out", default="runs/demo", help="run folder (default %(default)s)")
