@@ -105,7 +105,7 @@ class TrainConfig:
     eval_split: str = "test"  # learning curve: split scored every eval_every steps ("" = none)
     eval_every: int = 0  # steps between learning-curve points (0 = steps / 10)
     eval_frames: int = 20  # evenly spaced frames of eval_split per point
-    compile: bool = False  # torch.compile the net (pays on large images: start-up ~25 s)
+    compile: bool = False  # torch.compile the net (start-up ~25 s; no gain measured on a 2-core AVX2 host)
     precision: str = "auto"  # "fp32", "bf16" (autocast) or "auto" (bf16 where the CPU has AVX512-BF16/AMX)
     init: str = ""  # checkpoint to finetune from ("" = train from scratch)
     resume: bool = False  # continue RUN/checkpoint.pt
@@ -532,7 +532,7 @@ def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
 def resolve_precision(precision: str) -> str:
     """``"bf16"`` or ``"fp32"``: ``"auto"`` is bf16 only where the CPU computes it natively
     (AVX512-BF16 or AMX); elsewhere bf16 is emulated and slower than fp32 (measured on an AVX2
-    host: 12.2 s vs 1.65 s per RedKitchen step)."""
+    host: 8.4 s vs 0.72 s per RedKitchen step, scripts/bench_scr_step.py)."""
     native = any(getattr(torch.cpu, name, lambda: False)() for name in ("_is_avx512_bf16_supported",
                                                                          "_is_amx_tile_supported"))
     if precision == "auto":
@@ -823,7 +823,7 @@ def register_cli(subparsers) -> None:
     t.add_argument("--eval-split", default=d.eval_split,
                    help="split localized for the learning curve RUN/curve.jsonl (default %(default)s; '' = off)")
     t.add_argument("--eval-every", type=int, default=d.eval_every, help="steps between curve points (0: steps/10)")
-    t.add_argument("--compile", action="store_true", help="torch.compile the net (pays on 320x240 and larger)")
+    t.add_argument("--compile", action="store_true", help="torch.compile the net (no gain measured on 2 AVX2 cores)")
     t.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=d.precision,
                    help="auto: bf16 autocast where the CPU has AVX512-BF16/AMX, else fp32")
     t.set_defaults(func=_train_cmd)
