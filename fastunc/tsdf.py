@@ -101,14 +101,18 @@ class TSDFVolume:
             tsdf[i] = torch.where(upd, (tsdf[i] * w_old + val) / w_new.clamp(min=1.0), tsdf[i])
             weight[i] = w_new
 
-    def _sample(self, pts_N3: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Trilinear TSDF and "all eight neighbours observed" (0/1, trilinearly mixed) at world points."""
+    def _grid_volume(self) -> torch.Tensor:
+        """[1, 2, Z, Y, X]: TSDF and observed (0/1) in grid_sample's layout (built once per ray cast)."""
+        return torch.stack([self.tsdf, (self.weight > 0).float()]).permute(0, 3, 2, 1)[None].contiguous()
+
+    def _sample(self, vol: torch.Tensor, pts_N3: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trilinear TSDF and "all eight neighbours observed" (0/1, trilinearly mixed) at world points;
+        ``vol`` from :meth:`_grid_volume`."""
         X, Y, Z = self.shape
         g = (pts_N3 - torch.from_numpy(self.origin.astype(np.float32))) / self.voxel  # voxel index coords
         size = torch.tensor([X - 1, Y - 1, Z - 1], dtype=torch.float32).clamp(min=1)
         grid = (2.0 * g / size - 1.0).view(1, 1, 1, -1, 3)
         # grid_sample reads the last grid dim as (x -> W, y -> H, z -> D): volume as [1, C, Z, Y, X]
-        vol = torch.stack([self.tsdf, (self.weight > 0).float()]).permute(0, 3, 2, 1)[None]
         s = F.grid_sample(vol, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         s = s.view(2, -1)
         return s[0], s[1]
@@ -134,10 +138,11 @@ class TSDFVolume:
         step = 0.5 * self.trunc
         ts = torch.arange(near, far + step, step, dtype=torch.float32)
         out = torch.zeros(o.shape[0])
+        vol = self._grid_volume()
         for s in range(0, o.shape[0], chunk):
             oc, dc = o[s:s + chunk], dvec[s:s + chunk]
             n = oc.shape[0]
-            f, obs = self._sample((oc[:, None, :] + dc[:, None, :] * ts[None, :, None]).reshape(-1, 3))
+            f, obs = self._sample(vol, (oc[:, None, :] + dc[:, None, :] * ts[None, :, None]).reshape(-1, 3))
             f, ok = f.view(n, -1), obs.view(n, -1) > 0.999
             cross = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0)
             hit = cross.any(1)
@@ -151,7 +156,7 @@ class TSDFVolume:
             oh, dh = oc[rows], dc[rows]
             for _ in range(2):  # secant refinement inside the bracket
                 tm = ta + (tb - ta) * fa / (fa - fb).clamp(min=1e-6)
-                fm, _ = self._sample(oh + dh * tm[:, None])
+                fm, _ = self._sample(vol, oh + dh * tm[:, None])
                 pos = fm > 0
                 ta, fa = torch.where(pos, tm, ta), torch.where(pos, fm, fa)
                 tb, fb = torch.where(pos, tb, tm), torch.where(pos, fb, fm)
