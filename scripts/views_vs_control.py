@@ -1,0 +1,176 @@
+#!/usr/bin/env python
+"""The method's own comparison, with seeds: finetune one base E-SCRNet on real ∪ selected U-NeRF views
+("views") and, for the same steps and schedule, on the real frames alone ("control").
+
+Given a base net (``fastunc scr train``, trained on the real frames) and a render folder
+(``fastunc render``) of the same scene, this
+
+1. selects ``k`` views by the base net's epistemic uncertainty (``fastunc select``, high policy, the
+   pipeline's pruning): ``OUT/selection.json``;
+2. localizes the test split with the base net (the reference of the plateau check);
+3. for each seed 0 .. N−1 finetunes the base twice with the same seed, steps and learning rate (the
+   pipeline's finetuning: no L1 warm-up): ``OUT/arms/control-sN`` and ``OUT/arms/views-sN``, and
+   localizes the test split with each (confident 60 % of the correspondences, RANSAC-PnP);
+4. writes ``OUT/results.json`` (per-seed summaries, mean ± std, the per-seed differences views −
+   control) and ``OUT/results.md``, and the arms' learning curves (``OUT/curves-median.png``,
+   ``OUT/curves-l1.png``).
+
+The plateau check is the control's move of the median from the base: near 0 means the control's extra
+steps do not help on their own, so a difference between the arms is the views' doing.  Every unit is
+skipped when its outputs exist (training resumes from its checkpoint), so an interrupted run resumes.
+
+    python scripts/views_vs_control.py --base runs/rk4/base --render runs/rk4/render \\
+        --out runs/rk4/vvc --seeds 3 --steps 1000 --lr 5e-4 -k 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fastunc.io import atomic_write_json, atomic_write_text, read_json
+from fastunc.localize import LocalizeConfig
+from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_curve
+from fastunc.select import SelectConfig, run_select
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reproduce_tables import _localize, _train, aggregate  # noqa: E402  (the tables' units, shared)
+
+ARMS = ("control", "views")
+#: (summary key, label, digits, better when lower)
+SHOWN = (("median_t_cm", "median (cm)", 2, True), ("median_r_deg", "median (°)", 2, True),
+         ("acc_5cm_5deg", "% < 5 cm, 5°", 1, False), ("acc_10cm_10deg", "% < 10 cm, 10°", 1, False),
+         ("mean_coord_l1_m", "coord L1 (m)", 3, True))
+
+
+def _say(msg: str) -> None:
+    print(f"[views-vs-control] {msg}", file=sys.stderr, flush=True)
+
+
+def arm_config(base: str, base_tc: dict, arm: str, seed: int, steps: int, lr: float, selection: Path,
+               out: Path, threads: int) -> TrainConfig:
+    """The finetuning of ``base`` for one arm and seed: the base's own settings (scene, frames,
+    downscale, loss, augmentation, pixel thresholds) with the pipeline's finetuning changes."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    tc = TrainConfig(**{k: v for k, v in base_tc.items() if k in names})
+    return dataclasses.replace(tc, out=str(out), init=str(base), extra=[str(selection)] if arm == "views" else [],
+                               steps=steps, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False,
+                               minutes=0.0)
+
+
+def summarize(base: dict, arms: dict[str, list[dict]]) -> dict:
+    """Means ± std per arm and the per-seed differences views − control (seeds paired by index)."""
+    agg = {arm: aggregate(v) for arm, v in arms.items() if v}
+    n = min(len(arms.get("views", [])), len(arms.get("control", [])))
+    diff = {}
+    for key, *_ in SHOWN:
+        d = np.array([arms["views"][i][key] - arms["control"][i][key] for i in range(n)], np.float64)
+        diff[key] = {"per_seed": d.tolist(), "mean": float(d.mean()) if n else float("nan"),
+                     "std": float(d.std()) if n else float("nan")}
+    plateau = np.array([c["median_t_cm"] - base["median_t_cm"] for c in arms.get("control", [])], np.float64)
+    return {"aggregate": agg, "views_minus_control": diff,
+            "plateau_check_cm": {"per_seed": plateau.tolist(),
+                                 "mean": float(plateau.mean()) if plateau.size else float("nan")}}
+
+
+def results_markdown(res: dict) -> str:
+    """The comparison table (mean ± std over seeds, the base net's row, the per-seed differences)."""
+    info, s = res["info"], res["summary"]
+    agg, diff = s["aggregate"], s["views_minus_control"]
+    head = "| net | seeds | " + " | ".join(label for _, label, _, _ in SHOWN) + " |"
+    out = [f"# Views vs the same-steps control: `{info['scene']}`", "",
+           f"Base `{info['base']}` (step {info['base_step']}, every {info['every']}th training frame = "
+           f"{info['n_real']} frames, downscale {info['downscale']}); both arms finetune it {info['steps']} steps at "
+           f"lr {info['lr']:g} with the same seed; the views arm adds {info['n_selected']} selected views of "
+           f"`{info['render']}` (k = {info['k']}). {info['n_queries']} test queries, confident 60 % of the "
+           "correspondences, RANSAC-PnP.", "", head, "|" + " --- |" * (len(SHOWN) + 2)]
+    out.append("| base (no finetuning) | 1 | " + " | ".join(f"{res['base'][k]:.{d}f}" for k, _, d, _ in SHOWN) + " |")
+    for arm in ARMS:
+        if arm not in agg:
+            continue
+        cells = []
+        for k, _, d, _ in SHOWN:
+            m, sd, n = agg[arm][k]
+            cells.append(f"{m:.{d}f} ± {sd:.{d}f}" if n > 1 else f"{m:.{d}f}")
+        out.append(f"| {arm} | {len(res['arms'][arm])} | " + " | ".join(cells) + " |")
+    if diff and diff["median_t_cm"]["per_seed"]:
+        cells = []
+        for k, _, d, lower in SHOWN:
+            x = diff[k]
+            clear = abs(x["mean"]) > 2 * x["std"] and len(x["per_seed"]) > 1
+            verdict = ("views better" if (x["mean"] < 0) == lower else "views worse") if clear else "within 2 std"
+            cells.append(f"{x['mean']:+.{d}f} ± {x['std']:.{d}f} ({verdict})")
+        out.append(f"| **views − control** | {len(diff['median_t_cm']['per_seed'])} | " + " | ".join(cells) + " |")
+        out += ["", "Per-seed differences (views − control): " + "; ".join(
+            f"{label} " + ", ".join(f"{v:+.{d}f}" for v in diff[k]["per_seed"]) for k, label, d, _ in SHOWN) + "."]
+    p = s["plateau_check_cm"]
+    if p["per_seed"]:
+        out += ["", f"Plateau check: the control's extra real-only steps moved the median by "
+                    + ", ".join(f"{v:+.2f}" for v in p["per_seed"]) + " cm (per seed; near 0 = the base had converged)."]
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", required=True, help="base E-SCRNet run (trained on the real frames)")
+    ap.add_argument("--render", required=True, help="`fastunc render` folder of the same scene")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--scene", help="scene folder (default: the base run's)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 (default 3)")
+    ap.add_argument("--steps", type=int, default=1000, help="finetuning steps of each arm (default 1000)")
+    ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of each arm (default 5e-4)")
+    ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    args = ap.parse_args(argv)
+    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 1:
+        ap.error("--seeds, --steps, -k and --threads must be >= 1")
+    for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
+        if not path.exists():
+            ap.error(f"{flag} {path}: not found")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("fontTools").setLevel(logging.WARNING)  # matplotlib's PDF font subsetting
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _, ckpt = load_checkpoint(args.base)
+    base_tc = dict(ckpt["train_config"])
+    if args.scene:
+        base_tc["scene"] = args.scene
+    if base_tc.get("extra"):
+        ap.error(f"--base {args.base}: trained with extra views {base_tc['extra']}; the base must be real-only")
+
+    selection = out / "selection.json"
+    if not selection.is_file():
+        _say(f"select k = {args.k} views of {args.render} by the epistemic uncertainty of {args.base}")
+        run_select(SelectConfig(render_dir=args.render, scr_run=args.base, k=args.k, out=str(selection),
+                                threads=args.threads))
+    sel = read_json(selection)
+    lc = LocalizeConfig(run=args.base, scene=base_tc["scene"], threads=args.threads)
+    base = _localize(lc, Path(args.base), "base", "confident")  # into BASE/localize-confident (as the tables)
+    results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
+                        "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
+                        "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
+                        "steps": args.steps, "lr": args.lr, "n_queries": int(base.get("n_queries", 0))},
+               "base": base, "arms": {arm: [] for arm in ARMS}}
+    curves = {}
+    for seed in range(args.seeds):
+        for arm in ARMS:
+            tc = arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
+                            out / "arms" / f"{arm}-s{seed}", args.threads)
+            _train(tc, f"{arm}-s{seed}")
+            results["arms"][arm].append(_localize(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
+            curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
+            results["summary"] = summarize(base, results["arms"])
+            atomic_write_json(out / "results.json", results)
+            atomic_write_text(out / "results.md", results_markdown(results))
+    plot_curves(curves, out / "curves", f"views vs control: {Path(base_tc['scene']).name}")
+    print((out / "results.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

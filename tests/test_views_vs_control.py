@@ -1,0 +1,62 @@
+"""scripts/views_vs_control.py: the arms' configs and the comparison from hand-made summaries."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+_SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+sys.path.insert(0, str(_SCRIPTS))
+_SPEC = importlib.util.spec_from_file_location("views_vs_control", _SCRIPTS / "views_vs_control.py")
+vvc = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(vvc)
+
+
+def _s(t_cm, acc5, acc10=80.0):
+    return {"median_t_cm": t_cm, "median_r_deg": t_cm / 4, "acc_5cm_5deg": acc5, "acc_10cm_10deg": acc10,
+            "mean_coord_l1_m": t_cm / 50, "n_queries": 40}
+
+
+def test_arms_differ_only_in_the_views(tmp_path):
+    base_tc = {"scene": "S", "out": "base", "every": 16, "downscale": 4, "steps": 4000, "lr": 1e-3, "l1_warmup": 0.3,
+               "seed": 7, "extra": [], "aug_scale": 1.3, "not_a_field_any_more": 1}
+    sel = tmp_path / "selection.json"
+    c = vvc.arm_config("runs/base", base_tc, "control", 2, 1000, 5e-4, sel, tmp_path / "c", 1)
+    v = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "v", 1)
+    assert v.extra == [str(sel)] and c.extra == []
+    for tc in (c, v):  # the pipeline's finetuning of the base, the base's own data settings
+        assert (tc.init, tc.steps, tc.lr, tc.seed, tc.l1_warmup, tc.every, tc.downscale, tc.aug_scale) == \
+            ("runs/base", 1000, 5e-4, 2, 0.0, 16, 4, 1.3)
+    rest = lambda tc: {k: val for k, val in vars(tc).items() if k not in ("extra", "out")}  # noqa: E731
+    assert rest(c) == rest(v)
+
+
+def test_per_seed_differences_and_verdicts():
+    base = _s(8.0, 20.0)
+    arms = {"control": [_s(7.9, 30.0), _s(7.7, 32.0), _s(7.8, 31.0)],
+            "views": [_s(7.0, 36.0), _s(7.1, 40.0), _s(7.4, 31.5)]}
+    s = vvc.summarize(base, arms)
+    d = s["views_minus_control"]
+    assert d["median_t_cm"]["per_seed"] == pytest.approx([-0.9, -0.6, -0.4])
+    assert d["acc_5cm_5deg"]["mean"] == pytest.approx((6 + 8 + 0.5) / 3)
+    assert s["plateau_check_cm"]["per_seed"] == pytest.approx([-0.1, -0.3, -0.2])
+    res = {"info": {"scene": "S", "base": "b", "base_step": 4000, "every": 16, "n_real": 31, "downscale": 4,
+                    "steps": 1000, "lr": 5e-4, "n_selected": 100, "render": "r", "k": 100, "n_queries": 40},
+           "base": base, "arms": arms, "summary": s}
+    md = vvc.results_markdown(res)
+    row = next(line for line in md.splitlines() if line.startswith("| **views − control**"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2].startswith("-0.63 ± 0.21") and "views better" in cells[2]  # beyond 2 std
+    assert "within 2 std" in cells[4]  # +4.8 ± 3.2 points at 5 cm: not beyond 2 std
+    assert "| control | 3 | 7.80 ± 0.08 |" in md
+    assert "-0.10, -0.30, -0.20 cm" in md
+
+
+def test_one_seed_is_never_called_a_clear_difference():
+    s = vvc.summarize(_s(8.0, 20.0), {"control": [_s(7.0, 30.0)], "views": [_s(6.0, 40.0)]})
+    res = {"info": {"scene": "S", "base": "b", "base_step": 1, "every": 4, "n_real": 1, "downscale": 1, "steps": 1,
+                    "lr": 1e-3, "n_selected": 1, "render": "r", "k": 1, "n_queries": 1},
+           "base": _s(8.0, 20.0), "arms": {"control": [_s(7.0, 30.0)], "views": [_s(6.0, 40.0)]}, "summary": s}
+    row = next(line for line in vvc.results_markdown(res).splitlines() if "views − control" in line)
+    assert "views better" not in row and row.count("within 2 std") == 5
