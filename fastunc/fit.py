@@ -7,6 +7,13 @@ Loss per ray (rays drawn uniformly over all pixels of all training images)::
     L_depth = sg(V_z ** zeta_depth) * ( (t - t_gt)^2 / V_z + log V_z )   (valid-depth pixels; t along the ray)
     L = mean(L_color) + lambda_depth * mean_valid(L_depth)
 
+With ``appearance = "affine"`` each training frame i has its own colour transform
+``C_i = A_i C + b_i`` (``A_i`` [3, 3] from the identity, ``b_i`` [3] from 0; NeRF-W / nerfacto's
+per-image appearance, reduced to exposure and white balance), applied to the rendered colour mean
+before the loss, with ``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance
+is left as rendered.  Novel views, candidates and ``fastunc eval`` render the neutral appearance
+(identity): the field itself, with no frame's exposure.
+
 The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
 the field's density during training (cells the field finds empty are pruned; the depth prior
 keeps the rest). Training rays with measured depth use depth-guided sampling around it.
@@ -39,9 +46,10 @@ from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, r
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FitConfig", "fit", "load_run", "TrainingDiverged", "preview_panel"]
+__all__ = ["FitConfig", "FrameColorAffine", "fit", "load_run", "TrainingDiverged", "preview_panel"]
 
 CHECKPOINT = "checkpoint.pt"
+APPEARANCES = ("none", "affine")
 CONFIG = "config.json"
 METRICS = "metrics.json"
 
@@ -74,6 +82,8 @@ class FitConfig:
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
+    appearance: str = "none"  # "none" or "affine": a colour transform per training frame (module docstring)
+    appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
     train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
@@ -102,6 +112,10 @@ class FitConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lambda_depth < 0:
             raise ValueError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
+        if self.appearance not in APPEARANCES:
+            raise ValueError(f"appearance must be one of {APPEARANCES}, got {self.appearance!r}")
+        if self.appearance_reg < 0:
+            raise ValueError(f"appearance_reg must be >= 0, got {self.appearance_reg}")
         self.field.use_bf16()  # validates the option string
         return self
 
@@ -171,7 +185,8 @@ class RayData:
         return self.rgb.shape[0] * self.H * self.W
 
     def batch(self, n: int, gen: torch.Generator):
-        """Random rays: origins [n, 3], dirs [n, 3], rgb [n, 3] in [0, 1], guide t [n] (<= 0: none)."""
+        """Random rays: origins [n, 3], dirs [n, 3], rgb [n, 3] in [0, 1], guide t [n] (<= 0: none) and
+        the index of each ray's frame [n] (int64)."""
         flat = torch.randint(0, self.n_pixels, (n,), generator=gen)
         img = flat // (self.H * self.W)
         pix = flat % (self.H * self.W)
@@ -180,7 +195,28 @@ class RayData:
         rgb = self.rgb[img, v, u].float() / 255.0
         z = self.depth[img, v, u]
         t_gt = torch.where(z > 0, z / dz, torch.full_like(z, -1.0))
-        return o, d, rgb, t_gt
+        return o, d, rgb, t_gt, img
+
+
+class FrameColorAffine(torch.nn.Module):
+    """Per-training-frame affine colour transform ``C' = A[i] C + b[i]`` (exposure, white balance).
+
+    Parameters ``A`` [N, 3, 3] (initialised to the identity) and ``b`` [N, 3] (zeros); ``N`` training
+    frames in :class:`RayData` order.  Colours are linear [0, 1] RGB as rendered."""
+
+    def __init__(self, n_frames: int):
+        super().__init__()
+        self.A = torch.nn.Parameter(torch.eye(3).repeat(n_frames, 1, 1))
+        self.b = torch.nn.Parameter(torch.zeros(n_frames, 3))
+
+    def forward(self, color_R3: torch.Tensor, img_R: torch.Tensor) -> torch.Tensor:
+        """[R, 3] colours of rays from frames ``img_R`` [R] -> [R, 3] in those frames' appearance."""
+        return torch.einsum("rij,rj->ri", self.A[img_R], color_R3) + self.b[img_R]
+
+    def penalty(self) -> torch.Tensor:
+        """Mean over frames of |A - I|_F^2 + |b|^2 (0 at the neutral appearance)."""
+        eye = torch.eye(3, dtype=self.A.dtype)
+        return ((self.A - eye) ** 2).sum((1, 2)).mean() + (self.b ** 2).sum(1).mean()
 
 
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:
@@ -247,10 +283,14 @@ def unseen_cells(frames: list[Frame], grid: OccupancyGrid, stride: int = 8, near
 # loss
 
 
-def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig) -> tuple[torch.Tensor, dict]:
-    """beta-NLL color + lambda * depth NLL (module docstring). Returns the loss and float stats."""
+def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig,
+               color: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    """beta-NLL color + lambda * depth NLL (module docstring). Returns the loss and float stats.
+
+    ``color`` [R, 3]: the colour to compare with ``rgb_gt`` (default ``out.color``; the per-frame
+    appearance passes the transformed one)."""
     vc = out.color_var + cfg.color_var_floor
-    se = (out.color - rgb_gt) ** 2  # [R, 3]
+    se = ((out.color if color is None else color) - rgb_gt) ** 2  # [R, 3]
     nll_c = (se / vc[:, None] + torch.log(vc)[:, None]).mean(1)
     w = vc.detach() ** cfg.zeta if cfg.zeta > 0 else torch.ones_like(vc)
     l_color = (w * nll_c).mean()
@@ -280,7 +320,7 @@ def _lr_factor(it: int, cfg: FitConfig) -> float:
     return cfg.lr_final_factor + (1 - cfg.lr_final_factor) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
 
 
-def make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Optimizer:
+def make_optimizer(model: UNeRF, cfg: FitConfig, appearance: torch.nn.Module | None = None) -> torch.optim.Optimizer:
     """Adam over the hash table (no weight decay) and the MLPs, both backends: torch's fused
     (single-pass, vectorised) Adam. On 11.5 M table entries it takes 5.7 ms on two cores against
     45 ms for a one-pass Taichi Adam (scalar sqrt and division per entry) and 16 ms for the
@@ -288,6 +328,8 @@ def make_optimizer(model: UNeRF, cfg: FitConfig) -> torch.optim.Optimizer:
     mlp = [p for n, p in model.named_parameters() if n != "table"]
     groups = [{"params": [model.table], "weight_decay": 0.0},
               {"params": mlp, "weight_decay": cfg.weight_decay_mlp}]
+    if appearance is not None:  # regularised by FrameColorAffine.penalty, not by weight decay
+        groups.append({"params": list(appearance.parameters()), "weight_decay": 0.0})
     kw = dict(lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
     try:
         return torch.optim.Adam(groups, fused=True, **kw)
@@ -424,7 +466,10 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
     prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()
-    opt = make_optimizer(model, cfg)
+    appearance = FrameColorAffine(len(frames)) if cfg.appearance == "affine" else None
+    if appearance is not None and resume:
+        appearance.load_state_dict(ck["appearance"])
+    opt = make_optimizer(model, cfg, appearance)
     if resume:
         opt.load_state_dict(ck["optimizer"])
     preview = _Preview(cfg, scene_path)
@@ -435,6 +480,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             "model": model.state_dict(), "optimizer": opt.state_dict(),
             "grid": {**grid.state_dict(), "prior": prior}, "history": history, "train_seconds": train_seconds,
             "train_frames": data.names, "image_hw": [data.H, data.W], "K": data.K[0].tolist(),
+            **({"appearance": appearance.state_dict()} if appearance is not None else {}),
         })
 
     bar = progress_bar(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress)
@@ -447,14 +493,18 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             grid.update(lambda x: model.density(x, cfg.backend), decay=0.9, threshold=cfg.grid_threshold, generator=g)
             grid.occupied &= prior  # never march where the depth prior saw nothing
         gen = _gen(cfg.seed, it, 1)
-        o, d, rgb_gt, t_gt = data.batch(cfg.batch_rays, gen)
+        o, d, rgb_gt, t_gt, img = data.batch(cfg.batch_rays, gen)
         jitter = torch.rand(cfg.batch_rays, generator=gen) * 0.999
         f = _lr_factor(it, cfg)
         for pg in opt.param_groups:
             pg["lr"] = cfg.lr * f
         out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, prune=cfg.train_prune,
                             backend=cfg.backend)
-        loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg)
+        if appearance is None:
+            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg)
+        else:
+            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg, color=appearance(out_r.color, img))
+            loss = loss + cfg.appearance_reg * appearance.penalty()
         if not math.isfinite(stats["loss"]):
             bar.close()
             raise TrainingDiverged(
@@ -503,7 +553,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
 def _fit_cli(args) -> int:
     base = read_config_file(args.config) if args.config else {}
     cfg = FitConfig.from_dict(base, where=args.config or "config")
-    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend"):
+    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance"):
         v = getattr(args, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -527,5 +577,7 @@ def register_cli(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--seed", type=int)
     p.add_argument("--backend", choices=["taichi", "torch"])
+    p.add_argument("--appearance", choices=APPEARANCES,
+                   help=f"per-frame colour transform (default {FitConfig.appearance}; module docstring)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
     p.set_defaults(func=_fit_cli)

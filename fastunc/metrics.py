@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["psnr", "sparsification_curve", "ause", "spearman"]
+__all__ = ["psnr", "affine_psnr", "sparsification_curve", "ause", "spearman"]
 
 
 def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -21,6 +21,20 @@ def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -
         d = d[mask]
     mse = float(d.mean())
     return float("inf") if mse == 0 else -10.0 * np.log10(mse)
+
+
+def affine_psnr(pred: np.ndarray, target: np.ndarray) -> float:
+    """PSNR after the least-squares affine colour map of ``pred`` onto ``target`` (3×3 matrix + offset,
+    fitted over all pixels of the image, result clipped to [0, 1]).
+
+    ``pred``, ``target``: [H, W, 3] in [0, 1].  An exposure or white-balance difference between a
+    render and its ground truth costs raw PSNR but not this one, so the two tell exposure errors from
+    geometry and detail errors (nerfacto / NeRF-W evaluate the same way for appearance codes)."""
+    x = np.asarray(pred, np.float64).reshape(-1, 3)
+    y = np.asarray(target, np.float64).reshape(-1, 3)
+    X = np.concatenate([x, np.ones((len(x), 1))], 1)  # [P, 4]
+    M, *_ = np.linalg.lstsq(X, y, rcond=None)  # [4, 3]
+    return psnr(np.clip(X @ M, 0.0, 1.0), y)
 
 
 def sparsification_curve(sq_error: np.ndarray, order_key: np.ndarray, steps: int = 100) -> tuple[np.ndarray, np.ndarray]:

@@ -5,6 +5,10 @@ mean per-frame PSNR, depth MAE / RMSE over valid pixels, and for colour and dept
 the predicted variance (:mod:`fastunc.metrics`; per frame, then averaged) next to the AUSE of
 a random ordering, plus the Spearman correlation of uncertainty and error over all pixels.
 Colour error per pixel = mean over RGB of the squared error; depth error = squared z error.
+Next to the raw PSNR (the headline) ``psnr_affine`` is the PSNR after a per-image affine colour fit of
+the render to the ground truth (:func:`fastunc.metrics.affine_psnr`): the gap between the two is what
+exposure and white balance cost, the rest is geometry and detail.  Renders use the neutral appearance
+(no per-frame colour transform: held-out frames have none).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy as np
 
 from .fit import load_run, preview_panel
 from .io import atomic_write_json, atomic_write_png
-from .metrics import ause, psnr, spearman
+from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
 from .progress import progress_bar
 from .scene import load_scene
@@ -52,7 +56,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     frames = scene.frames_of(cfg.split) if cfg.split in scene.splits else scene.frames
     frames = [frames[i] for i in _pick(len(frames), cfg.max_frames)]
     rng = np.random.default_rng(cfg.seed)
-    per = {k: [] for k in ("psnr", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
+    per = {k: [] for k in ("psnr", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
     pool = {k: [] for k in ("ce", "cv", "de", "dv")}
     abs_err = []
@@ -63,6 +67,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         r = render_image(model, grid, fcfg.march, f.K, f.c2w, H, W, backend=fcfg.backend)
         gt = f.rgb.astype(np.float32) / 255.0
         per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
+        per["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
         ce = ((r["rgb"] - gt) ** 2).mean(-1).ravel()
         cv = r["color_var"].ravel()
         a = ause(ce, cv, cfg.ause_steps)
@@ -93,12 +98,13 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     res = {
         "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
         "psnr": float(np.mean(per["psnr"])),
+        "psnr_affine": float(np.mean(per["psnr_affine"])),
         # the tail: a mean far above the median means a few pixels (edges, floaters, holes) carry the MAE
         **({"depth_mae_m": float(abs_all.mean()), "depth_rmse_m": float(np.sqrt((abs_all ** 2).mean())),
             "depth_median_m": float(np.median(abs_all)), "depth_p95_m": float(np.quantile(abs_all, 0.95))}
            if abs_all.size else dict.fromkeys(("depth_mae_m", "depth_rmse_m", "depth_median_m", "depth_p95_m"),
                                               float("nan"))),
-        **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k != "psnr"},
+        **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k not in ("psnr", "psnr_affine")},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
         "train_seconds": float(ck.get("train_seconds", float("nan"))),
@@ -121,7 +127,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
 
 def _cli(args) -> int:
     res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json))
-    print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB, depth MAE "
+    print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB ({res['psnr_affine']:.2f} dB "
+          f"after a per-image affine colour fit), depth MAE "
           f"{100 * res['depth_mae_m']:.2f} cm (median {100 * res['depth_median_m']:.2f}, 95th percentile "
           f"{100 * res['depth_p95_m']:.2f}), RMSE {100 * res['depth_rmse_m']:.2f} cm")
     print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "

@@ -185,3 +185,55 @@ def test_unseen_cells_stop_at_the_first_occupied_cell():
     assert not unseen[_cell_of(grid, [0.5, 0.5, 0.8])]  # behind the blocker on the central rays
     with pytest.raises(ValueError, match="cells"):
         grid.mark_cells(cells.float())
+
+
+def test_frame_colour_affine_starts_neutral_and_fits_an_exposure():
+    """The transform starts at the identity (penalty 0) and, optimised alone, recovers a known
+    per-frame gain/offset; frames are independent."""
+    from fastunc.fit import FrameColorAffine
+
+    g = torch.Generator().manual_seed(0)
+    app = FrameColorAffine(3)
+    c = torch.rand(600, 3, generator=g)
+    img = torch.randint(0, 3, (600,), generator=g)
+    assert torch.equal(app(c, img).detach(), c) and float(app.penalty().detach()) == 0.0
+    gain = torch.tensor([[1.0, 1.0, 1.0], [0.7, 0.8, 0.9], [1.2, 1.1, 1.0]])
+    off = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, -0.02], [-0.1, 0.0, 0.03]])
+    target = c * gain[img] + off[img]
+    opt = torch.optim.Adam(app.parameters(), lr=0.02)
+    for _ in range(800):
+        opt.zero_grad()
+        ((app(c, img) - target) ** 2).mean().backward()
+        opt.step()
+    assert torch.allclose(torch.diagonal(app.A.detach(), dim1=1, dim2=2), gain, atol=0.02)
+    assert torch.allclose(app.b.detach(), off, atol=0.02)
+
+
+def test_affine_psnr_ignores_exposure_not_structure():
+    from fastunc.metrics import affine_psnr
+
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(0.1, 0.8, (20, 24, 3))
+    exposed = np.clip(gt * np.array([0.8, 0.9, 1.1]) + 0.05, 0, 1)
+    assert psnr(exposed, gt) < 25 and affine_psnr(exposed, gt) > 60  # exposure alone: recovered
+    noisy = np.clip(gt + rng.normal(0, 0.05, gt.shape), 0, 1)
+    assert abs(affine_psnr(noisy, gt) - psnr(noisy, gt)) < 0.3  # noise: the fit cannot help much
+
+
+def test_fit_with_per_frame_appearance_resumes_and_renders_neutral(tiny_scene, tmp_path):
+    """appearance = affine: transforms in the checkpoint (one per frame), exact resume, eval works
+    and reports the affine-fit PSNR at least as high as the raw one."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    fit(tiny_cfg(tiny_scene, a, iters=40, appearance="affine"), progress=False)
+    fit(tiny_cfg(tiny_scene, b, iters=20, appearance="affine"), progress=False)
+    fit(tiny_cfg(tiny_scene, b, iters=40, appearance="affine"), resume=True, progress=False)
+    ca, cb = load_run(a)[3], load_run(b)[3]
+    assert ca["appearance"]["A"].shape == (16, 3, 3)
+    assert not torch.equal(ca["appearance"]["A"], torch.eye(3).repeat(16, 1, 1))  # it was trained
+    for k in ("A", "b"):
+        assert torch.allclose(ca["appearance"][k], cb["appearance"][k], atol=1e-6)
+    assert torch.allclose(ca["model"]["table"], cb["model"]["table"], atol=1e-6)
+    res = evaluate(EvalConfig(run=str(a), split="test"), progress=False)
+    assert res["psnr_affine"] >= res["psnr"] - 1e-6
+    with pytest.raises(ValueError, match="appearance"):
+        tiny_cfg(tiny_scene, a, appearance="nerfw").validate()
