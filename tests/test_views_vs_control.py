@@ -24,6 +24,8 @@ def test_arms_differ_only_in_the_views(tmp_path):
     sel = tmp_path / "selection.json"
     c = vvc.arm_config("runs/base", base_tc, "control", 2, 1000, 5e-4, sel, tmp_path / "c", 1)
     v = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "v", 1)
+    r = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "r", 1, "render")
+    assert v.view_geometry == "tsdf" and r.view_geometry == "render"
     assert v.extra == [str(sel)] and c.extra == []
     for tc in (c, v):  # the pipeline's finetuning of the base, the base's own data settings
         assert (tc.init, tc.steps, tc.lr, tc.seed, tc.l1_warmup, tc.every, tc.downscale, tc.aug_scale) == \
