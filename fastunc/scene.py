@@ -92,6 +92,7 @@ __all__ = [
     "Frame",
     "Scene",
     "load_scene",
+    "split_names",
     "detect_layout",
     "scene_bounds",
     "register_depth_to_color",
@@ -655,6 +656,19 @@ def _load_frame(src: _Source, downscale: int, register: bool | str) -> Frame | N
         log.warning("skipping frame %r: no valid depth in %s", src.name, src.depth)
         return None
     return Frame(src.name, np.ascontiguousarray(rgb), depth, np.array(K, dtype=np.float64), c2w)
+
+
+def split_names(path, split: str) -> list[str]:
+    """Frame names of ``split`` of the scene at ``path``, in order, without reading any image.
+
+    Raises:
+        FileNotFoundError: missing folder or layout.  ValueError: unknown ``split``."""
+    layout, where = detect_layout(path)
+    index = _INDEXERS[layout](where)
+    if split not in index.splits:
+        root = where.parent if layout == "nerfstudio" else where
+        raise ValueError(f"{root}: no split {split!r}; available: {sorted(index.splits)}")
+    return list(index.splits[split])
 
 
 def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int = 1,

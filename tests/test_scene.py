@@ -12,7 +12,8 @@ import pytest
 from fastunc.demo_scene import demo_intrinsics, demo_trajectories, make_demo_room, render_view
 from fastunc.geometry import backproject, opencv_to_opengl, project, rotmat_to_quat
 from fastunc.scene import (SEVEN_SCENES_COLOR_K, SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_DEPTH_TO_COLOR, Frame,
-                           detect_layout, downscale_frame, load_scene, register_depth_to_color, scene_bounds)
+                           detect_layout, downscale_frame, load_scene, register_depth_to_color, scene_bounds,
+                           split_names)
 
 REDKITCHEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
 W, H = 32, 24
@@ -256,6 +257,10 @@ def test_subset_reads_only_the_split(tmp_path, views):
         load_scene(tmp_path, split="test")
     with pytest.raises(ValueError, match="no split 'val'.*available"):
         load_scene(tmp_path, split="val")
+    # the split's names without reading an image (the corrupt test images are not touched)
+    assert split_names(tmp_path, "test") == names[1::2] and split_names(tmp_path, "train") == names[::2]
+    with pytest.raises(ValueError, match="no split 'val'.*available"):
+        split_names(tmp_path, "val")
 
 
 # ----------------------------------------------------------------------------------------------
