@@ -8,10 +8,10 @@ Loss per ray (rays drawn uniformly over all pixels of all training images)::
     L = mean(L_color) + lambda_depth * mean_valid(L_depth)
 
 With ``appearance = "affine"`` each training frame i has its own colour transform
-``C_i = A_i C + b_i`` (``A_i`` [3, 3] from the identity, ``b_i`` [3] from 0; NeRF-W / nerfacto's
-per-image appearance, reduced to exposure and white balance), applied to the rendered colour mean
-before the loss, with ``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance
-is left as rendered.  Novel views, candidates and ``fastunc eval`` render the neutral appearance
+``C_i = A_i C + b_i`` (``A_i`` [3, 3] from the identity, ``b_i`` [3] from 0, centred so that they
+average to the identity over the frames; NeRF-W / nerfacto's per-image appearance, reduced to
+exposure and white balance), applied to the rendered colour mean before the loss, with
+``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance is left as rendered.  Novel views, candidates and ``fastunc eval`` render the neutral appearance
 (identity): the field itself, with no frame's exposure.
 
 The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
@@ -199,24 +199,35 @@ class RayData:
 
 
 class FrameColorAffine(torch.nn.Module):
-    """Per-training-frame affine colour transform ``C' = A[i] C + b[i]`` (exposure, white balance).
+    """Per-training-frame affine colour transform ``C' = A_i C + b_i`` (exposure, white balance).
 
-    Parameters ``A`` [N, 3, 3] (initialised to the identity) and ``b`` [N, 3] (zeros); ``N`` training
-    frames in :class:`RayData` order.  Colours are linear [0, 1] RGB as rendered."""
+    Parameters ``A`` [N, 3, 3] and ``b`` [N, 3] (``N`` training frames in :class:`RayData` order),
+    initialised to the identity.  The transforms applied are *centred*: ``A_i = I + A[i] - mean(A)``,
+    ``b_i = b[i] - mean(b)``, so they average to the identity over the frames.  Without that the
+    field and the transforms can trade a common colour shift freely and the field's own (neutral)
+    colour drifts: on RedKitchen the uncentred form lost 1.4 dB of raw test PSNR while gaining 0.6 dB
+    after an affine fit (docs/BENCHMARKS.md).  Colours are linear [0, 1] RGB as rendered."""
 
     def __init__(self, n_frames: int):
         super().__init__()
         self.A = torch.nn.Parameter(torch.eye(3).repeat(n_frames, 1, 1))
         self.b = torch.nn.Parameter(torch.zeros(n_frames, 3))
 
+    def transforms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The centred transforms: ``A`` [N, 3, 3] (mean I) and ``b`` [N, 3] (mean 0)."""
+        eye = torch.eye(3, dtype=self.A.dtype)
+        return eye + self.A - self.A.mean(0, keepdim=True), self.b - self.b.mean(0, keepdim=True)
+
     def forward(self, color_R3: torch.Tensor, img_R: torch.Tensor) -> torch.Tensor:
         """[R, 3] colours of rays from frames ``img_R`` [R] -> [R, 3] in those frames' appearance."""
-        return torch.einsum("rij,rj->ri", self.A[img_R], color_R3) + self.b[img_R]
+        A, b = self.transforms()
+        return torch.einsum("rij,rj->ri", A[img_R], color_R3) + b[img_R]
 
     def penalty(self) -> torch.Tensor:
-        """Mean over frames of |A - I|_F^2 + |b|^2 (0 at the neutral appearance)."""
-        eye = torch.eye(3, dtype=self.A.dtype)
-        return ((self.A - eye) ** 2).sum((1, 2)).mean() + (self.b ** 2).sum(1).mean()
+        """Mean over frames of |A_i - I|_F^2 + |b_i|^2 of the centred transforms (0 at the identity)."""
+        A, b = self.transforms()
+        eye = torch.eye(3, dtype=A.dtype)
+        return ((A - eye) ** 2).sum((1, 2)).mean() + (b ** 2).sum(1).mean()
 
 
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:

@@ -188,8 +188,8 @@ def test_unseen_cells_stop_at_the_first_occupied_cell():
 
 
 def test_frame_colour_affine_starts_neutral_and_fits_an_exposure():
-    """The transform starts at the identity (penalty 0) and, optimised alone, recovers a known
-    per-frame gain/offset; frames are independent."""
+    """The transform starts at the identity (penalty 0), stays centred (mean identity over frames)
+    and, optimised alone, recovers known per-frame gains/offsets that average to the identity."""
     from fastunc.fit import FrameColorAffine
 
     g = torch.Generator().manual_seed(0)
@@ -197,16 +197,18 @@ def test_frame_colour_affine_starts_neutral_and_fits_an_exposure():
     c = torch.rand(600, 3, generator=g)
     img = torch.randint(0, 3, (600,), generator=g)
     assert torch.equal(app(c, img).detach(), c) and float(app.penalty().detach()) == 0.0
-    gain = torch.tensor([[1.0, 1.0, 1.0], [0.7, 0.8, 0.9], [1.2, 1.1, 1.0]])
-    off = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, -0.02], [-0.1, 0.0, 0.03]])
+    gain = torch.tensor([[1.0, 1.0, 1.0], [0.7, 0.8, 0.9], [1.3, 1.2, 1.1]])  # mean 1
+    off = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, -0.02], [-0.05, 0.0, 0.02]])  # mean 0
     target = c * gain[img] + off[img]
     opt = torch.optim.Adam(app.parameters(), lr=0.02)
     for _ in range(800):
         opt.zero_grad()
         ((app(c, img) - target) ** 2).mean().backward()
         opt.step()
-    assert torch.allclose(torch.diagonal(app.A.detach(), dim1=1, dim2=2), gain, atol=0.02)
-    assert torch.allclose(app.b.detach(), off, atol=0.02)
+    A, b = (t.detach() for t in app.transforms())
+    assert torch.allclose(torch.diagonal(A, dim1=1, dim2=2), gain, atol=0.02)
+    assert torch.allclose(b, off, atol=0.02)
+    assert torch.allclose(A.mean(0), torch.eye(3), atol=1e-6) and torch.allclose(b.mean(0), torch.zeros(3), atol=1e-6)
 
 
 def test_affine_psnr_ignores_exposure_not_structure():
