@@ -23,10 +23,12 @@ C = 12 for the evidential head (``[γ, ν, α, β]`` × xyz), 3 for the plain SC
 With the default ``width=32``: 0.675 M parameters and 1.02 GMACs (2.05 GFLOPs) per 320×240
 image for the evidential head (0.673 M / 1.02 GMACs for the L1 head; exact numbers from
 :func:`count_params`, :func:`count_macs`). Dilations 2 and 4 in the last 3×3 layers widen the
-receptive field to 135 px (of a 320×240 input) at no extra cost. On the idle 2-core dev machine
-one training step of 8 images (forward + backward + Adam, channels-last) takes ≈ 0.18 s and a
-single forward ≈ 8 ms (``width=48``: 1.41 M parameters, 2.16 GMACs, ≈ 0.49 s per step — the
-narrower net was chosen because a 20-minute budget on shared cores is step-bound).
+receptive field to 135 px (of a 320×240 input) at no extra cost. One training step of 8 images at
+320×240 (forward + backward + Adam, channels-last, 2 threads; ``scripts/bench_scr_step.py``) takes
+≈ 0.41 s on a 2-vCPU AMD Zen 4 host and ≈ 0.72 s on a Zen 1 (AVX2) one; at 160×120 ≈ 0.2 s.  The
+first measurement here, ≈ 0.18 s at 320×240, was not reproduced (docs/BENCHMARKS.md).  ``width=48``
+(1.41 M parameters, 2.16 GMACs) costs ≈ 2.7× the step time of the default; the narrower net was
+chosen because a 20-minute budget on shared cores is step-bound.
 ReLU everywhere, no normalisation (batches are
 small; DSAC*/ACE do the same). The input is an RGB image (0..255, normalised inside); the output
 coordinates are relative to the scene centre, in metres, so the γ bias starts at 0; γ is the
