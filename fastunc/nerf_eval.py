@@ -25,7 +25,7 @@ from .io import atomic_write_json, atomic_write_png
 from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
 from .progress import progress_bar
-from .scene import load_scene
+from .scene import load_spaced
 from .unerf import render_image
 
 log = logging.getLogger(__name__)
@@ -43,18 +43,10 @@ class EvalConfig:
     seed: int = 0  # random-ordering baseline
 
 
-def _pick(n: int, k: int) -> list[int]:
-    if k <= 0 or n <= k:
-        return list(range(n))
-    return sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
-
-
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     """Evaluate a fit run on a held-out split; writes JSON and a sparsification plot."""
     model, grid, fcfg, ck = load_run(cfg.run)
-    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, split=cfg.split)
-    frames = scene.frames_of(cfg.split) if cfg.split in scene.splits else scene.frames
-    frames = [frames[i] for i in _pick(len(frames), cfg.max_frames)]
+    frames = load_spaced(fcfg.scene, cfg.split, cfg.max_frames, downscale=fcfg.downscale)  # only those are read
     rng = np.random.default_rng(cfg.seed)
     per = {k: [] for k in ("psnr", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}

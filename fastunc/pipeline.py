@@ -42,9 +42,10 @@ thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
 absent) with :data:`DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its plateau
-(3000 steps, L1 warm-up) and both finetuning arms of 1000 steps — about 20 minutes on a 2-core AVX2
-host (estimated from the arms' step rate; docs/BENCHMARKS.md), over the earlier 10-minute budget,
-which the under-trained 1500-step base met but which made the views-vs-control comparison noise.
+(3000 steps, L1 warm-up) and both finetuning arms of 1000 steps — 18 min 54 s on a quiet 2-core AVX2
+(Zen 1) host (fit 181 s, E-SCRNet 534 s, finetune 194 s, control 181 s; docs/BENCHMARKS.md), over the
+earlier 10-minute budget, which the under-trained 1500-step base met but which made the
+views-vs-control comparison noise.
 """
 
 from __future__ import annotations

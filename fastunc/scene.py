@@ -93,6 +93,8 @@ __all__ = [
     "Scene",
     "load_scene",
     "split_names",
+    "evenly_spaced",
+    "load_spaced",
     "detect_layout",
     "scene_bounds",
     "register_depth_to_color",
@@ -658,17 +660,36 @@ def _load_frame(src: _Source, downscale: int, register: bool | str) -> Frame | N
     return Frame(src.name, np.ascontiguousarray(rgb), depth, np.array(K, dtype=np.float64), c2w)
 
 
+def _split_of(index, root: Path, split: str) -> list[str]:
+    """The names of ``split`` in a layout index; ValueError naming the scene and the splits it has."""
+    if split not in index.splits:
+        raise ValueError(f"{root}: no split {split!r}; available: {sorted(index.splits)}")
+    return list(index.splits[split])
+
+
 def split_names(path, split: str) -> list[str]:
     """Frame names of ``split`` of the scene at ``path``, in order, without reading any image.
 
     Raises:
         FileNotFoundError: missing folder or layout.  ValueError: unknown ``split``."""
     layout, where = detect_layout(path)
-    index = _INDEXERS[layout](where)
-    if split not in index.splits:
-        root = where.parent if layout == "nerfstudio" else where
-        raise ValueError(f"{root}: no split {split!r}; available: {sorted(index.splits)}")
-    return list(index.splits[split])
+    return _split_of(_INDEXERS[layout](where), where.parent if layout == "nerfstudio" else where, split)
+
+
+def evenly_spaced(n: int, k: int) -> list[int]:
+    """``min(n, k)`` evenly spaced indices of ``range(n)``, the first and the last included
+    (``k <= 0``: all of them)."""
+    if k <= 0 or n <= k:
+        return list(range(n))
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
+
+
+def load_spaced(path, split: str, k: int, *, downscale: int = 1) -> list[Frame]:
+    """``k`` evenly spaced frames of ``split`` (:func:`evenly_spaced`), reading only those images.
+
+    Raises: as :func:`split_names` and :func:`load_scene`."""
+    names = split_names(path, split)
+    return load_scene(path, downscale=downscale, names=[names[i] for i in evenly_spaced(len(names), k)]).frames
 
 
 def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int = 1,
@@ -712,10 +733,8 @@ def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int
         chosen = list(names)
     elif split is None:
         chosen = [s.name for s in index.sources][::every]
-    elif split in index.splits:
-        chosen = index.splits[split][::every]
     else:
-        raise ValueError(f"{root}: no split {split!r}; available: {sorted(index.splits)}")
+        chosen = _split_of(index, root, split)[::every]
     sources = [by_name[n] for n in chosen]
     workers = max(1, min(4, os.cpu_count() or 1))
     with ThreadPoolExecutor(workers) as pool:  # image decoding releases the GIL

@@ -227,11 +227,6 @@ def _selection_in(p: Path) -> Path | None:
 # the fit: training views and the point cloud
 
 
-def _pick(n: int, k: int) -> np.ndarray:
-    """``min(n, k)`` evenly spaced indices of ``range(n)``."""
-    return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(int)) if n else np.zeros(0, int)
-
-
 def training_views(fit_run, cfg: CloudConfig | None = None, *, progress: bool = True, cache: bool = True,
                    loaded: tuple | None = None) -> TrainingViews:
     """Render the fit's training views small and make the point cloud (module docstring).
@@ -281,11 +276,11 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
 
     from .geometry import backproject, scale_intrinsics
     from .progress import progress_bar
-    from .scene import load_scene
+    from .scene import evenly_spaced, load_scene
     from .unerf import render_image
 
     all_names = list(ck["train_frames"])
-    names = [all_names[i] for i in _pick(len(all_names), cfg.max_views)]
+    names = [all_names[i] for i in evenly_spaced(len(all_names), cfg.max_views)]
     frames = load_scene(fcfg.scene, downscale=fcfg.downscale, names=names).frames
     H0, W0 = (int(x) for x in ck["image_hw"])
     f = min(1.0, cfg.max_side / max(H0, W0))

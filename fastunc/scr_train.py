@@ -39,7 +39,7 @@ from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .progress import progress_bar
-from .scene import downscale_frame, load_scene, scene_bounds, split_names
+from .scene import downscale_frame, load_scene, load_spaced, scene_bounds
 from .scr_net import NetConfig, SCRNet
 
 __all__ = [
@@ -456,15 +456,9 @@ def _eval_frames(cfg: TrainConfig) -> list:
     the split is off or the scene has no such split)."""
     if not cfg.eval_split:
         return []
-    try:
-        names = split_names(cfg.scene, cfg.eval_split)
-    except ValueError as e:
-        log.info("learning curve off: %s", e)
-        return []
-    idx = np.unique(np.linspace(0, len(names) - 1, min(cfg.eval_frames, len(names))).round().astype(int))
     try:  # only the chosen frames are read (not the whole split)
-        return load_scene(cfg.scene, downscale=cfg.downscale, names=[names[i] for i in idx]).frames
-    except ValueError as e:  # e.g. no frame with valid depth
+        return load_spaced(cfg.scene, cfg.eval_split, cfg.eval_frames, downscale=cfg.downscale)
+    except ValueError as e:  # no such split, or no frame with valid depth
         log.info("learning curve off: %s", e)
         return []
 

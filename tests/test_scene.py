@@ -545,3 +545,11 @@ def test_nerfstudio_bad_input(tmp_path, views):
     (tmp_path / "transforms.json").write_text('{"frames": [\n  oops]}')
     with pytest.raises(ValueError, match="transforms.json:2: invalid JSON"):
         load_scene(tmp_path)
+
+
+def test_evenly_spaced_indices():
+    from fastunc.scene import evenly_spaced
+
+    assert evenly_spaced(6, 3) == [0, 2, 5] and evenly_spaced(10, 2) == [0, 9]
+    assert evenly_spaced(4, 10) == [0, 1, 2, 3] and evenly_spaced(5, 0) == list(range(5))
+    assert evenly_spaced(0, 3) == [] and evenly_spaced(7, 1) == [0]

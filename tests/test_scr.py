@@ -417,13 +417,13 @@ def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch
 
 
 def test_eval_frames_reads_only_the_evenly_spaced_frames(demo, monkeypatch):
-    from fastunc import scr_train
+    from fastunc import scene, scr_train
     from fastunc.scene import split_names
 
     names = split_names(demo, "test")
     read = []
-    real_load = scr_train.load_scene
-    monkeypatch.setattr(scr_train, "load_scene", lambda *a, **k: read.append(k.get("names")) or real_load(*a, **k))
+    real_load = scene.load_scene  # every frame read goes through it (scene.load_spaced calls it)
+    monkeypatch.setattr(scene, "load_scene", lambda *a, **k: read.append(k.get("names")) or real_load(*a, **k))
     frames = scr_train._eval_frames(TrainConfig(scene=str(demo), eval_frames=3, downscale=1))
     assert len(names) == 6
     want = [names[0], names[2], names[5]]  # linspace(0, 5, 3) = 0, 2.5, 5, rounded half to even
