@@ -93,6 +93,8 @@ class TrainConfig:
     aug_scale: float = 1.2  # scale drawn log-uniformly in [1/s, s]
     aug_brightness: float = 0.2  # additive brightness offset, fraction of 255
     aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
+    aug_shift: float = 0.0  # max translation, fraction of the image size (zero padding lets a CNN learn absolute
+    # image position; shifts break that)
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
@@ -132,6 +134,8 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if self.aug_scale < 1.0:
             raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
+        if not 0.0 <= self.aug_shift < 1.0:
+            raise ValueError(f"aug_shift: must be in [0, 1), got {self.aug_shift}")
         self.extra = [str(e) for e in self.extra]
 
 
@@ -304,8 +308,8 @@ class SCRDataset:
     """Training samples ``(image, target coords, mask, weight)`` on the output grid, augmented.
 
     Augmentation (seeded by the generator passed to :meth:`sample`): in-plane rotation and scale
-    about the image centre (the image is warped, the targets are looked up at the *source* pixel of
-    each output cell, so they stay exact), brightness and contrast.
+    about the image centre and a translation of up to ``aug_shift`` × (W, H) (the image is warped,
+    the targets are looked up at the *source* pixel of each output cell, so they stay exact), brightness and contrast.
 
     ``sample`` returns ``image_B3HW`` float32 (0..255), ``coords_B3hw`` float32, ``mask_Bhw`` bool,
     ``weight_Bhw`` float32, where ``h, w = H/8, W/8``.
@@ -333,6 +337,8 @@ class SCRDataset:
             angle = rng.uniform(-c.aug_rotation_deg, c.aug_rotation_deg)
             scale = math.exp(rng.uniform(-math.log(c.aug_scale), math.log(c.aug_scale)))
             M = cv2.getRotationMatrix2D(((W - 1) / 2.0, (H - 1) / 2.0), angle, scale)
+            if c.aug_shift > 0:
+                M[:, 2] += rng.uniform(-c.aug_shift, c.aug_shift, 2) * (W, H)
             img = cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             Minv = cv2.invertAffineTransform(M)
             src_x = Minv[0, 0] * xs + Minv[0, 1] * ys + Minv[0, 2]
@@ -770,6 +776,7 @@ def _train_cmd(args: argparse.Namespace) -> int:
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
         view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
         eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
+        aug_rotation_deg=args.aug_rotation_deg, aug_scale=args.aug_scale, aug_shift=args.aug_shift,
     )
     run_train(cfg)
     return 0
@@ -808,6 +815,12 @@ def register_cli(subparsers) -> None:
     t.add_argument("--resume", action="store_true", help="continue RUN/checkpoint.pt")
     t.add_argument("--seed", type=int, default=d.seed)
     t.add_argument("--threads", type=int, default=d.threads)
+    t.add_argument("--aug-rotation", type=float, default=d.aug_rotation_deg, dest="aug_rotation_deg",
+                   help="max in-plane rotation, degrees (default %(default)s)")
+    t.add_argument("--aug-scale", type=float, default=d.aug_scale,
+                   help="scale drawn log-uniformly in [1/s, s] (default %(default)s)")
+    t.add_argument("--aug-shift", type=float, default=d.aug_shift,
+                   help="max translation, fraction of the image size (default %(default)s)")
     t.add_argument("--max-color-var", type=float, default=d.max_color_var)
     t.add_argument("--max-depth-var", type=float, default=d.max_depth_var)
     t.add_argument("--min-opacity", type=float, default=d.min_opacity)

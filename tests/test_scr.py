@@ -92,8 +92,9 @@ def _pixel_view(H=48, W=64):
     return ViewTargets("px", rgb, np.stack([u, v, np.zeros_like(u)], -1), np.ones((H, W), np.float32))
 
 
-def test_augmentation_keeps_targets_consistent():
-    cfg = TrainConfig(scene="", aug_rotation_deg=15, aug_scale=1.3, aug_brightness=0, aug_contrast=0)
+@pytest.mark.parametrize("shift", [0.0, 0.25])
+def test_augmentation_keeps_targets_consistent(shift):
+    cfg = TrainConfig(scene="", aug_rotation_deg=15, aug_scale=1.3, aug_shift=shift, aug_brightness=0, aug_contrast=0)
     ds = SCRDataset([_pixel_view()], cfg)
     rng = np.random.default_rng(0)
     for _ in range(5):
@@ -107,6 +108,26 @@ def test_augmentation_keeps_targets_consistent():
         assert np.abs(seen_u - coords[0, ys, xs]).max() <= 1.0
         assert np.abs(seen_v - coords[1, ys, xs]).max() <= 1.0
         assert (weight[~mask] == 0).all() and (coords[:, ~mask] == 0).all()
+
+
+def test_shift_augmentation_translates_the_image():
+    cfg = TrainConfig(scene="", aug_rotation_deg=0, aug_scale=1.0, aug_shift=0.25, aug_brightness=0, aug_contrast=0)
+    ds = SCRDataset([_pixel_view()], cfg)
+    rng = np.random.default_rng(1)
+    offsets = set()
+    for _ in range(8):
+        img, coords, mask, _ = ds.item(0, rng)
+        ys, xs = np.nonzero(mask)
+        # pure translation: every valid cell's target is its own pixel moved by one common offset
+        du, dv = coords[0, ys, xs] - (xs * 8 + 4), coords[1, ys, xs] - (ys * 8 + 4)
+        assert np.ptp(du) <= 1 and np.ptp(dv) <= 1
+        assert np.abs(du).max() <= 0.25 * 64 + 1 and np.abs(dv).max() <= 0.25 * 48 + 1
+        offsets.add((int(np.rint(du.mean())), int(np.rint(dv.mean()))))
+        # cells whose source lies outside the image are masked out, the others kept
+        assert mask.sum() >= (6 - np.ceil(abs(dv.mean()) / 8) - 1) * (8 - np.ceil(abs(du.mean()) / 8) - 1)
+    assert len(offsets) >= 6  # the shift is drawn per sample
+    with pytest.raises(ValueError, match="aug_shift"):
+        TrainConfig(scene="", aug_shift=1.5)
 
 
 def test_dataset_without_augmentation_matches_backprojection(demo):
