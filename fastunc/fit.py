@@ -14,6 +14,14 @@ exposure and white balance), applied to the rendered colour mean before the loss
 ``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance is left as rendered.  Novel views, candidates and ``fastunc eval`` render the neutral appearance
 (identity): the field itself, with no frame's exposure.
 
+With ``pose_refine`` each training frame also gets a camera correction (:class:`FramePoseCorrection`:
+rotation about the camera centre and translation, centred over the frames so the world frame does
+not move), optimised with the field at ``pose_lr`` (rays are corrected before marching; the samples'
+positions ``o + t d`` and view directions carry the gradient to the correction, through the hash
+encoding's position gradient), with ``pose_reg * mean_i(|ω_i|^2 + |τ_i|^2)`` added.  The refined
+training poses are written to ``poses_refined.txt`` (poses.txt format) and their movement to
+``metrics.json``; scene coordinates, candidates and the TSDF still use the scene's own poses.
+
 The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
 the field's density during training (cells the field finds empty are pruned; the depth prior
 keeps the rest). Training rays with measured depth use depth-guided sampling around it.
@@ -40,6 +48,7 @@ import torch
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
+from .poses import write_poses
 from .progress import progress_bar
 from .scene import Frame, load_scene, scene_bounds
 from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, render_rays
@@ -52,6 +61,7 @@ CHECKPOINT = "checkpoint.pt"
 APPEARANCES = ("none", "affine")
 CONFIG = "config.json"
 METRICS = "metrics.json"
+REFINED_POSES = "poses_refined.txt"  # with pose_refine: the training frames' corrected c2w (poses.txt format)
 
 
 class TrainingDiverged(RuntimeError):
@@ -84,6 +94,10 @@ class FitConfig:
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
     appearance: str = "none"  # "none" or "affine": a colour transform per training frame (module docstring)
     appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
+    pose_refine: bool = False  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)
+    pose_lr: float = 1e-3  # its peak Adam learning rate (radians and metres; same warm-up and decay as lr)
+    pose_reg: float = 1e-2  # weight of the corrections' squared size
+    pose_warmup: int = 200  # corrections frozen for the first steps (the young field's gradients only add noise)
     train_prune: bool = False  # density pre-pass dropping samples behind termination while training
     grid_resolution: int = 128  # occupancy cells per axis
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
@@ -107,6 +121,8 @@ class FitConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.grid_unknown_stride < 0:
             raise ValueError(f"grid_unknown_stride must be >= 0, got {self.grid_unknown_stride}")
+        if self.pose_warmup < 0:
+            raise ValueError(f"pose_warmup must be >= 0, got {self.pose_warmup}")
         for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -114,8 +130,9 @@ class FitConfig:
             raise ValueError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
         if self.appearance not in APPEARANCES:
             raise ValueError(f"appearance must be one of {APPEARANCES}, got {self.appearance!r}")
-        if self.appearance_reg < 0:
-            raise ValueError(f"appearance_reg must be >= 0, got {self.appearance_reg}")
+        for name in ("appearance_reg", "pose_lr", "pose_reg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         self.field.use_bf16()  # validates the option string
         return self
 
@@ -230,6 +247,68 @@ class FrameColorAffine(torch.nn.Module):
         return ((A - eye) ** 2).sum((1, 2)).mean() + (b ** 2).sum(1).mean()
 
 
+def so3_exp(omega_N3: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices [N, 3, 3] of axis-angle vectors [N, 3] (Rodrigues; exact gradient at 0)."""
+    th2 = (omega_N3 ** 2).sum(-1, keepdim=True)[..., None]  # [N, 1, 1]
+    small = th2 < 1e-8
+    th2s = torch.where(small, torch.ones_like(th2), th2)
+    th = th2s.sqrt()
+    a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(th) / th)
+    b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(th)) / th2s)
+    wx, wy, wz = omega_N3.unbind(-1)
+    z = torch.zeros_like(wx)
+    W = torch.stack([z, -wz, wy, wz, z, -wx, -wy, wx, z], -1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=omega_N3.dtype, device=omega_N3.device)
+    return eye + a * W + b * (W @ W)
+
+
+class FramePoseCorrection(torch.nn.Module):
+    """Per-training-frame camera refinement: a rotation ``R(ω_i)`` about the camera centre and a
+    translation ``τ_i`` (world axes, metres), ``c2w'_i = [R(ω_i) R_i | t_i + τ_i]``.
+
+    Parameters ``omega`` and ``tau`` [N, 3] (``N`` training frames in :class:`RayData` order), zero
+    at the start.  Like :class:`FrameColorAffine` the applied corrections are *centred* (the mean
+    ω and τ over the frames are subtracted), so the frames cannot drift together and the world frame
+    stays the one of the input poses (renders at the scene's poses still line up)."""
+
+    def __init__(self, n_frames: int):
+        super().__init__()
+        self.omega = torch.nn.Parameter(torch.zeros(n_frames, 3))
+        self.tau = torch.nn.Parameter(torch.zeros(n_frames, 3))
+
+    def corrections(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The centred corrections: ``omega`` [N, 3] (radians) and ``tau`` [N, 3] (metres), mean 0."""
+        return self.omega - self.omega.mean(0, keepdim=True), self.tau - self.tau.mean(0, keepdim=True)
+
+    def forward(self, origins_R3: torch.Tensor, dirs_R3: torch.Tensor, img_R: torch.Tensor):
+        """Rays [R, 3] of frames ``img_R`` [R] -> the corrected cameras' rays (origins, unit dirs)."""
+        w, t = self.corrections()
+        R = so3_exp(w)[img_R]
+        return origins_R3 + t[img_R], torch.einsum("rij,rj->ri", R, dirs_R3)
+
+    def penalty(self) -> torch.Tensor:
+        """Mean over frames of |ω_i|^2 + |τ_i|^2 of the centred corrections."""
+        w, t = self.corrections()
+        return (w ** 2).sum(1).mean() + (t ** 2).sum(1).mean()
+
+    @torch.no_grad()
+    def refined(self, c2w_N44: torch.Tensor) -> torch.Tensor:
+        """The corrected camera-to-world poses [N, 4, 4] of the input ones."""
+        w, t = self.corrections()
+        out = c2w_N44.clone()
+        out[:, :3, :3] = so3_exp(w.to(c2w_N44.dtype)) @ c2w_N44[:, :3, :3]
+        out[:, :3, 3] = c2w_N44[:, :3, 3] + t.to(c2w_N44.dtype)
+        return out
+
+    @torch.no_grad()
+    def moved(self) -> dict:
+        """How far the corrections moved the cameras: mean/max translation (cm) and rotation (°)."""
+        w, t = self.corrections()
+        tn, wn = 100.0 * t.norm(dim=1), torch.rad2deg(w.norm(dim=1))
+        return {"mean_cm": float(tn.mean()), "max_cm": float(tn.max()),
+                "mean_deg": float(wn.mean()), "max_deg": float(wn.max())}
+
+
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:
     """[P, 3] world points back-projected from the frames' valid depth (subsampled)."""
     from .geometry import backproject
@@ -331,7 +410,8 @@ def _lr_factor(it: int, cfg: FitConfig) -> float:
     return cfg.lr_final_factor + (1 - cfg.lr_final_factor) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
 
 
-def make_optimizer(model: UNeRF, cfg: FitConfig, appearance: torch.nn.Module | None = None) -> torch.optim.Optimizer:
+def make_optimizer(model: UNeRF, cfg: FitConfig, appearance: torch.nn.Module | None = None,
+                   poses: torch.nn.Module | None = None) -> torch.optim.Optimizer:
     """Adam over the hash table (no weight decay) and the MLPs, both backends: torch's fused
     (single-pass, vectorised) Adam. On 11.5 M table entries it takes 5.7 ms on two cores against
     45 ms for a one-pass Taichi Adam (scalar sqrt and division per entry) and 16 ms for the
@@ -341,6 +421,11 @@ def make_optimizer(model: UNeRF, cfg: FitConfig, appearance: torch.nn.Module | N
               {"params": mlp, "weight_decay": cfg.weight_decay_mlp}]
     if appearance is not None:  # regularised by FrameColorAffine.penalty, not by weight decay
         groups.append({"params": list(appearance.parameters()), "weight_decay": 0.0})
+    if poses is not None:  # own learning rate (radians and metres), regularised by FramePoseCorrection.penalty
+        groups.append({"params": list(poses.parameters()), "weight_decay": 0.0, "lr": cfg.pose_lr,
+                       "base_lr": cfg.pose_lr})
+    for g in groups:
+        g.setdefault("base_lr", cfg.lr)
     kw = dict(lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
     try:
         return torch.optim.Adam(groups, fused=True, **kw)
@@ -480,7 +565,10 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
     appearance = FrameColorAffine(len(frames)) if cfg.appearance == "affine" else None
     if appearance is not None and resume:
         appearance.load_state_dict(ck["appearance"])
-    opt = make_optimizer(model, cfg, appearance)
+    poses = FramePoseCorrection(len(frames)) if cfg.pose_refine else None
+    if poses is not None and resume:
+        poses.load_state_dict(ck["poses"])
+    opt = make_optimizer(model, cfg, appearance, poses)
     if resume:
         opt.load_state_dict(ck["optimizer"])
     preview = _Preview(cfg, scene_path)
@@ -492,7 +580,10 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             "grid": {**grid.state_dict(), "prior": prior}, "history": history, "train_seconds": train_seconds,
             "train_frames": data.names, "image_hw": [data.H, data.W], "K": data.K[0].tolist(),
             **({"appearance": appearance.state_dict()} if appearance is not None else {}),
+            **({"poses": poses.state_dict()} if poses is not None else {}),
         })
+        if poses is not None:  # the training frames' refined poses, readable by read_poses
+            write_poses(out / REFINED_POSES, poses.refined(data.c2w.double()).numpy(), data.names)
 
     bar = progress_bar(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress)
     stats = {}
@@ -508,7 +599,11 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         jitter = torch.rand(cfg.batch_rays, generator=gen) * 0.999
         f = _lr_factor(it, cfg)
         for pg in opt.param_groups:
-            pg["lr"] = cfg.lr * f
+            pg["lr"] = pg.get("base_lr", cfg.lr) * f  # checkpoints before pose_refine lack base_lr
+        if poses is not None and it < cfg.pose_warmup:
+            opt.param_groups[-1]["lr"] = 0.0  # the pose group is the last one (make_optimizer)
+        if poses is not None:
+            o, d = poses(o, d, img)
         out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, prune=cfg.train_prune,
                             backend=cfg.backend)
         if appearance is None:
@@ -516,6 +611,8 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         else:
             loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg, color=appearance(out_r.color, img))
             loss = loss + cfg.appearance_reg * appearance.penalty()
+        if poses is not None:
+            loss = loss + cfg.pose_reg * poses.penalty()
         if not math.isfinite(stats["loss"]):
             bar.close()
             raise TrainingDiverged(
@@ -552,7 +649,8 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
     preview.write(out / "preview" / "final.png", model, grid, cfg)
     summary = {"iters": cfg.iters, "train_seconds": train_seconds, "final": stats, "history": history,
                "train_frames": len(frames), "image_hw": [data.H, data.W], "scene": str(scene_path),
-               "occupied_fraction": grid.occupied_fraction}
+               "occupied_fraction": grid.occupied_fraction,
+               **({"pose_refinement": poses.moved()} if poses is not None else {})}
     atomic_write_json(out / METRICS, summary)
     return summary
 
@@ -564,7 +662,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
 def _fit_cli(args) -> int:
     base = read_config_file(args.config) if args.config else {}
     cfg = FitConfig.from_dict(base, where=args.config or "config")
-    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance"):
+    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance", "pose_refine"):
         v = getattr(args, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -590,5 +688,7 @@ def register_cli(sub) -> None:
     p.add_argument("--backend", choices=["taichi", "torch"])
     p.add_argument("--appearance", choices=APPEARANCES,
                    help=f"per-frame colour transform (default {FitConfig.appearance}; module docstring)")
+    p.add_argument("--pose-refine", action="store_true", default=None,
+                   help="optimise a camera correction per training frame (module docstring)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
     p.set_defaults(func=_fit_cli)

@@ -215,7 +215,10 @@ def render_rays(
 ) -> RayBundleOutput:
     """March, evaluate the field and composite a batch of rays.
 
-    Differentiable w.r.t. the model parameters (the marcher is not). ``guide_t`` enables
+    Differentiable w.r.t. the model parameters (the marcher is not) and, when ``origins`` or ``dirs``
+    require grad (camera refinement), w.r.t. the rays: the samples' positions are rebuilt as
+    ``o + t d`` with the marcher's ``t`` held fixed, and the view directions feed the colour head.
+    ``guide_t`` enables
     depth-guided sampling (training with measured depth) and ends those rays just behind the
     measured surface. ``prune`` evaluates density first (no gradient) and drops the samples behind
     each ray's early termination, so colour and gradients are computed only where they matter.
@@ -225,8 +228,9 @@ def render_rays(
         # nothing behind a measured surface is observed: stop there (plus the guide interval)
         far = torch.where(guide_t > 0, guide_t + 2.0 * march.guide_k * march.guide_std, torch.full_like(guide_t, far))
         far = far.clamp(max=march.far).contiguous()
+    ray_grad = origins.requires_grad or dirs.requires_grad
     samples = march_rays(
-        origins, dirs, grid, near=march.near, far=far, step=march.step, max_samples=march.max_samples,
+        origins.detach(), dirs.detach(), grid, near=march.near, far=far, step=march.step, max_samples=march.max_samples,
         jitter=jitter, guide_t=guide_t, guide_std=march.guide_std, guide_k=march.guide_k,
         guide_step=march.guide_step if guide_t is not None else None, backend=backend,
     )
@@ -246,7 +250,11 @@ def render_rays(
             keep = transmittance_cutoff(sig.contiguous(), samples.deltas, samples.packed_info,
                                         t_thresh=march.t_thresh)
             samples = truncate_samples(samples, keep)
-        sigma, rgb, svar = model(samples.positions, ray_sh[samples.ray_indices.long()], backend=backend)
+        x = samples.positions
+        if ray_grad:
+            ri = samples.ray_indices.long()
+            x = origins[ri] + samples.t[:, None] * dirs[ri]
+        sigma, rgb, svar = model(x, ray_sh[samples.ray_indices.long()], backend=backend)
     C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
                                 samples.packed_info, t_thresh=march.t_thresh, backend=backend)
     return RayBundleOutput(C, Vc, z, Vz, O, samples.n_samples)

@@ -11,8 +11,10 @@ to it (points outside the box take the features of the nearest boundary point). 
 point are the trilinear interpolation of its cell's 8 vertex features, level after level:
 output column ``l * F + f``.
 
-Differentiable w.r.t. the table only; positions are treated as constants (U-NeRF never needs
-position gradients: samples come from the non-differentiable marcher).
+Differentiable w.r.t. the table and, when ``x.requires_grad`` (camera refinement: samples moved by
+a differentiable pose correction), w.r.t. the positions: the gradient of the trilinear weights
+inside each cell, zero where a point is clamped to the box (a separate point-parallel kernel, run
+only when asked for).
 
 Why not Taichi autodiff: see :mod:`fastunc.kernels.composite`; the backward here is a plain
 scatter-add written by hand (``ti.atomic_add``; on 2 CPU threads contention on the small, dense
@@ -121,7 +123,8 @@ def hash_encode(
     """Encode world positions with a multiresolution hash grid.
 
     Args:
-        x: [N, 3] world positions (metres), same dtype as ``table``; not differentiated.
+        x: [N, 3] world positions (metres), same dtype as ``table``; differentiated when it requires grad
+            (gradients are piecewise: the weights' derivative inside each cell, 0 outside the box).
         table: [cfg.n_params, F] feature table (float32, or float64 for gradient checks).
         aabb: [6] ``(xmin, ymin, zmin, xmax, ymax, zmax)`` of the scene box.
         cfg: the grid's shape.
@@ -272,29 +275,66 @@ def _kernels(dtype: torch.dtype, n_features: int):
             for i in range(u.shape[0]):
                 scatter(u, levels, g_out, v_table, i, l, False)
 
-    return fwd, bwd_atomic, bwd_by_level
+    @ti.kernel
+    def bwd_pos(u: arr2, table: arr2, levels: iarr2, g_out: arr2, g_u: arr2):
+        # d out / d u: per point (no races), every level's 8 corners; d w_c / d fr_a is the product
+        # of the other two axes' factors with the sign of corner c along a, and d fr / d u = res
+        for i in range(u.shape[0]):
+            gu = ti.Vector([0.0, 0.0, 0.0], dt=real)
+            for l in range(levels.shape[0]):
+                res = levels[l, 0]
+                size = levels[l, 1]
+                off = levels[l, 2]
+                dense = levels[l, 3]
+                p0, fr = cell(u, i, res)
+                for c in ti.static(range(8)):
+                    cx, cy, cz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                    wx = fr[0] if cx else 1.0 - fr[0]
+                    wy = fr[1] if cy else 1.0 - fr[1]
+                    wz = fr[2] if cz else 1.0 - fr[2]
+                    row = off + corner_index(p0[0] + cx, p0[1] + cy, p0[2] + cz, res, size, dense)
+                    dot = ti.cast(0.0, real)
+                    for f in ti.static(range(F)):
+                        dot += g_out[i, l * F + f] * table[row, f]
+                    r = ti.cast(res, real) * dot
+                    gu[0] += r * (1.0 if cx else -1.0) * wy * wz
+                    gu[1] += r * (1.0 if cy else -1.0) * wx * wz
+                    gu[2] += r * (1.0 if cz else -1.0) * wx * wy
+            for a in ti.static(range(3)):
+                g_u[i, a] = gu[a]
+
+    return fwd, bwd_atomic, bwd_by_level, bwd_pos
 
 
 class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, table, aabb, cfg):
-        fwd, _, _ = _kernels(table.dtype, cfg.n_features)
+        fwd = _kernels(table.dtype, cfg.n_features)[0]
         levels = cfg.level_table(device=x.device)
         out = torch.empty((x.shape[0], cfg.out_dim), dtype=table.dtype, device=x.device)
         u = _normalise(x.detach(), aabb.detach()).contiguous()  # [N, 3] in [0, 1]
         if x.shape[0] > 0:
             fwd(u, table.detach(), levels, out)
-        ctx.save_for_backward(u, levels)
+        ctx.save_for_backward(u, levels, table, x, aabb)
         ctx.cfg = cfg
-        ctx.table_shape = table.shape
         return out
 
     @staticmethod
     def backward(ctx, g_out):
-        u, levels = ctx.saved_tensors
-        _, bwd_atomic, bwd_by_level = _kernels(g_out.dtype, ctx.cfg.n_features)
-        bwd = bwd_atomic if kernel_device().type == "cuda" else bwd_by_level
-        v_table = torch.zeros(ctx.table_shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
-        if u.shape[0] > 0:
-            bwd(u, levels, g_out.contiguous(), v_table)
-        return None, v_table, None, None
+        u, levels, table, x, aabb = ctx.saved_tensors
+        _, bwd_atomic, bwd_by_level, bwd_pos = _kernels(g_out.dtype, ctx.cfg.n_features)
+        g_out = g_out.contiguous()
+        v_table = g_x = None
+        if ctx.needs_input_grad[1]:
+            bwd = bwd_atomic if kernel_device().type == "cuda" else bwd_by_level
+            v_table = torch.zeros(table.shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
+            if u.shape[0] > 0:
+                bwd(u, levels, g_out, v_table)
+        if ctx.needs_input_grad[0]:
+            g_u = torch.zeros_like(u)
+            if u.shape[0] > 0:
+                bwd_pos(u, table.detach().contiguous(), levels, g_out, g_u)
+            lo, hi = aabb[:3], aabb[3:]
+            inside = ((x >= lo) & (x <= hi)).to(g_u.dtype)  # the clamp to the box passes no gradient
+            g_x = g_u * inside / (hi - lo)
+        return g_x, v_table, None, None

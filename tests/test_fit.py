@@ -239,3 +239,74 @@ def test_fit_with_per_frame_appearance_resumes_and_renders_neutral(tiny_scene, t
     assert res["psnr_affine"] >= res["psnr"] - 1e-6
     with pytest.raises(ValueError, match="appearance"):
         tiny_cfg(tiny_scene, a, appearance="nerfw").validate()
+
+
+def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
+    import cv2
+
+    from fastunc.fit import so3_exp
+
+    g = torch.Generator().manual_seed(0)
+    w = torch.cat([torch.randn(20, 3, generator=g, dtype=torch.float64),
+                   1e-6 * torch.randn(5, 3, generator=g, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)])
+    R = so3_exp(w)
+    for wi, Ri in zip(w, R):
+        assert np.allclose(Ri.numpy(), cv2.Rodrigues(wi.numpy())[0], atol=1e-12)
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(26, 3, 3), atol=1e-12)
+    # exact derivative at and near zero (the series branch) and away from it
+    for w0 in (torch.zeros(1, 3), 1e-5 * torch.ones(1, 3), torch.tensor([[0.3, -0.2, 0.5]])):
+        assert torch.autograd.gradcheck(so3_exp, [w0.double().requires_grad_()], eps=1e-7, atol=1e-7)
+
+
+def test_pose_correction_is_centred_and_matches_its_refined_poses(tiny_scene):
+    from fastunc.fit import FramePoseCorrection, RayData
+
+    data = RayData(load_scene(tiny_scene, split="train").frames)
+    pc = FramePoseCorrection(len(data.names))
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        pc.omega.copy_(0.05 * torch.randn(pc.omega.shape, generator=g))
+        pc.tau.copy_(0.03 * torch.randn(pc.tau.shape, generator=g))
+    w, t = pc.corrections()
+    assert torch.allclose(w.mean(0), torch.zeros(3), atol=1e-7) and torch.allclose(t.mean(0), torch.zeros(3), atol=1e-7)
+    o, d, _, _, img = data.batch(300, torch.Generator().manual_seed(2))
+    o2, d2 = pc(o, d, img)
+    # the same pixels' rays, built from the refined poses, are the corrected rays
+    refined = pc.refined(data.c2w)
+    flat = torch.randint(0, data.n_pixels, (300,), generator=torch.Generator().manual_seed(2))
+    pix = flat % (data.H * data.W)
+    from fastunc.unerf import camera_rays
+
+    o3, d3, _ = camera_rays(data.K[img], refined[img], pix % data.W, pix // data.W)
+    assert torch.allclose(o2, o3, atol=1e-6) and torch.allclose(d2, d3, atol=1e-6)
+    assert torch.allclose(d2.norm(dim=1), torch.ones(300), atol=1e-6)
+    moved = pc.moved()
+    assert 0 < moved["mean_cm"] <= moved["max_cm"] and 0 < moved["mean_deg"] <= moved["max_deg"]
+    assert float(FramePoseCorrection(4).penalty().detach()) == 0.0
+
+
+def test_fit_with_pose_refinement_resumes_and_writes_refined_poses(tiny_scene, tmp_path):
+    from fastunc.poses import read_poses
+
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    summary = fit(tiny_cfg(tiny_scene, a, iters=40, pose_refine=True, pose_warmup=10), progress=False)
+    fit(tiny_cfg(tiny_scene, b, iters=20, pose_refine=True, pose_warmup=10), progress=False)
+    fit(tiny_cfg(tiny_scene, b, iters=40, pose_refine=True, pose_warmup=10), resume=True, progress=False)
+    ca, cb = load_run(a)[3], load_run(b)[3]
+    assert ca["poses"]["tau"].shape == (16, 3) and ca["poses"]["tau"].abs().max() > 0  # it was trained
+    for k in ("omega", "tau"):
+        assert torch.allclose(ca["poses"][k], cb["poses"][k], atol=1e-7)
+    # exact to rounding: the resumed poses measured 4e-9 m from the straight run's (fused Adam on the
+    # reloaded small tensors, not reproducible bit for bit), which Adam's normalised steps carry into
+    # rarely hit table rows as ~1e-6 (a plain-loop Adam resumes bit-exactly)
+    assert torch.allclose(ca["model"]["table"], cb["model"]["table"], atol=1e-5)
+    names, c2w = read_poses(a / "poses_refined.txt")
+    assert names == ca["train_frames"] and c2w.shape == (16, 4, 4)
+    assert summary["pose_refinement"]["max_cm"] > 0
+    # frozen during the warm-up: all 40 steps inside it leave the poses where they were
+    fit(tiny_cfg(tiny_scene, c, iters=40, pose_refine=True, pose_warmup=40), progress=False)
+    assert load_run(c)[3]["poses"]["tau"].abs().max() == 0
+    orig = np.stack([f.c2w for f in load_scene(tiny_scene, split="train").frames])
+    assert np.allclose(read_poses(c / "poses_refined.txt")[1], orig, atol=1e-6)
+    with pytest.raises(ValueError, match="pose_lr"):
+        tiny_cfg(tiny_scene, a, pose_lr=-1.0).validate()

@@ -62,6 +62,46 @@ def test_kernel_matches_twin(dtype, rtol, seed):
     assert rel_err(res[0][1], res[1][1]) < rtol
 
 
+def test_gradcheck_positions_float64():
+    # position gradients (camera refinement): finite differences on random points strictly inside
+    # the box, away from the box faces (the clamp kinks there); the table's gradient is checked above
+    aabb = torch.tensor([-1.0, -0.5, 0.0, 1.0, 1.5, 3.0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(3)
+    x = (aabb[:3] + (0.02 + 0.96 * torch.rand(30, 3, generator=g, dtype=torch.float64)) * (aabb[3:] - aabb[:3]))
+    x.requires_grad_()
+    table = torch.randn(SMALL.n_params, 2, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda xx: hash_encode(xx, table, aabb, SMALL), [x], eps=1e-7, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float32, RTOL_F32), (torch.float64, RTOL_F64)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_position_gradient_matches_twin(dtype, rtol, seed):
+    # includes points outside the box (clamped: zero gradient) and the box's corners exactly
+    cfg = HashGridConfig(n_levels=8, n_features=4, log2_table_size=12, base_resolution=8, finest_resolution=256)
+    aabb = torch.tensor([0.5, -2.0, -1.0, 3.5, 1.0, 0.5], dtype=dtype)
+    x0 = points(3000, dtype, seed, aabb)
+    g = torch.Generator().manual_seed(seed + 10)
+    table = torch.randn(cfg.n_params, cfg.n_features, generator=g, dtype=dtype)
+    cot = torch.randn(x0.shape[0], cfg.out_dim, generator=g, dtype=dtype)
+    grads = []
+    for fn in (hash_encode, hash_encode_torch):
+        x = x0.clone().requires_grad_()
+        (gx,) = torch.autograd.grad((fn(x, table, aabb, cfg) * cot).sum(), x)
+        grads.append(gx)
+    assert rel_err(grads[0], grads[1]) < rtol
+    outside = (x0 < aabb[:3]) | (x0 > aabb[3:])  # [N, 3]: clamped coordinates
+    assert outside.any() and (grads[0][outside] == 0).all()
+    assert (grads[0][~outside] != 0).float().mean() > 0.99
+
+
+def test_table_only_backward_skips_positions():
+    aabb = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    x = torch.rand(50, 3)
+    table = SMALL.init_table().requires_grad_()
+    hash_encode(x, table, aabb, SMALL).sum().backward()
+    assert x.grad is None and table.grad is not None
+
+
 def test_vertices_read_their_rows():
     # at a grid vertex the trilinear weights are one-hot: the feature is that vertex's row
     aabb = torch.tensor([0.0, 0, 0, 1, 1, 1], dtype=torch.float64)

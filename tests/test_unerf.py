@@ -76,3 +76,39 @@ def test_unobserved_mass_is_flagged_as_uncertain():
     assert empty.any()
     assert torch.allclose(torch.from_numpy(full["color_var"])[empty], torch.tensor(1.0 / 3.0))
     assert (full["color_var"] >= bare["color_var"]).all() and (full["depth_var"] >= bare["depth_var"]).all()
+
+
+def test_ray_gradients_match_the_torch_twin_and_finite_differences():
+    """Camera refinement's path: render_rays differentiates w.r.t. origins and dirs (positions o + t d
+    with the marcher's t fixed, the hash encoding's position gradient, the SH view directions)."""
+    model, grid, o, d, march = small_setup()
+    o, d = o[:200].clone(), d[:200].clone()
+    g = torch.Generator().manual_seed(5)
+    w_c, w_z = torch.randn(200, 3, generator=g), torch.randn(200, generator=g)
+
+    def loss(oo, dd, backend):
+        out = render_rays(model, grid, oo, dd, march, prune=False, backend=backend)
+        return (out.color * w_c).sum() + (out.depth * w_z).sum()
+
+    grads = {}
+    for backend in ("taichi", "torch"):
+        oo, dd = o.clone().requires_grad_(), d.clone().requires_grad_()
+        grads[backend] = torch.autograd.grad(loss(oo, dd, backend), [oo, dd])
+    for a, b in zip(grads["taichi"], grads["torch"]):
+        assert a.abs().max() > 0
+        assert (a - b).abs().max() <= 1e-3 * b.abs().max()
+    # a step against the gradient lowers the loss by about the predicted amount (the marcher's
+    # samples move with the rays, so finite differences are only first-order close: float64
+    # finite differences of the position gradient itself are in test_kernels_encoding)
+    go, gd = grads["taichi"]
+    sq = float((go ** 2).sum() + (gd ** 2).sum())
+    with torch.no_grad():
+        l0 = float(loss(o, d, "taichi"))
+        for eta in (1e-3 / sq ** 0.5, 3e-3 / sq ** 0.5):
+            drop = l0 - float(loss(o - eta * go, d - eta * gd, "taichi"))
+            assert 0.5 * eta * sq < drop < 1.5 * eta * sq, (eta, drop, eta * sq)
+    # the marcher never sees the graph: no gradient requested, nothing changes
+    with torch.no_grad():
+        ref = render_rays(model, grid, o, d, march, prune=False)
+    out = render_rays(model, grid, o.clone().requires_grad_(), d, march, prune=False)
+    assert torch.allclose(out.color.detach(), ref.color, atol=1e-6)
