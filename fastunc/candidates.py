@@ -313,7 +313,7 @@ def run_candidates(run_dir, cfg: CandidateConfig, out=None) -> tuple[CandidateSe
     Returns:
         ``(candidate set, path written)``.
     """
-    from .fit import load_run
+    from .fit import load_run, run_train_poses
     from .scene import load_scene
 
     cfg.validate()
@@ -322,7 +322,7 @@ def run_candidates(run_dir, cfg: CandidateConfig, out=None) -> tuple[CandidateSe
         if key not in ck:
             raise ValueError(f"{run_dir}: checkpoint lacks {key!r} (made by an older fastunc fit); refit the run")
     scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
-    train_c2w = np.stack([f.c2w for f in scene.frames])
+    train_c2w = run_train_poses(ck, scene.names, np.stack([f.c2w for f in scene.frames]))  # refined if it was
     cands = make_candidates(grid, train_c2w, np.asarray(ck["K"]), tuple(ck["image_hw"]), cfg,
                             train_names=scene.names, backend=fcfg.backend)
     out = Path(out) if out is not None else Path(run_dir) / "candidates.txt"

@@ -292,12 +292,15 @@ class FramePoseCorrection(torch.nn.Module):
         return (w ** 2).sum(1).mean() + (t ** 2).sum(1).mean()
 
     @torch.no_grad()
-    def refined(self, c2w_N44: torch.Tensor) -> torch.Tensor:
-        """The corrected camera-to-world poses [N, 4, 4] of the input ones."""
+    def refined(self, c2w_M44: torch.Tensor, frames_M: torch.Tensor | None = None) -> torch.Tensor:
+        """The corrected camera-to-world poses [M, 4, 4] of input poses of training frames
+        ``frames_M`` (indices; default all N frames in order)."""
         w, t = self.corrections()
-        out = c2w_N44.clone()
-        out[:, :3, :3] = so3_exp(w.to(c2w_N44.dtype)) @ c2w_N44[:, :3, :3]
-        out[:, :3, 3] = c2w_N44[:, :3, 3] + t.to(c2w_N44.dtype)
+        if frames_M is not None:
+            w, t = w[frames_M], t[frames_M]
+        out = c2w_M44.clone()
+        out[:, :3, :3] = so3_exp(w.to(c2w_M44.dtype)) @ c2w_M44[:, :3, :3]
+        out[:, :3, 3] = c2w_M44[:, :3, 3] + t.to(c2w_M44.dtype)
         return out
 
     @torch.no_grad()
@@ -307,6 +310,21 @@ class FramePoseCorrection(torch.nn.Module):
         tn, wn = 100.0 * t.norm(dim=1), torch.rad2deg(w.norm(dim=1))
         return {"mean_cm": float(tn.mean()), "max_cm": float(tn.max()),
                 "mean_deg": float(wn.mean()), "max_deg": float(wn.max())}
+
+
+def run_train_poses(ck: dict, names: list[str], c2w_N44: np.ndarray) -> np.ndarray:
+    """The cameras a fit run trained with, for frames ``names`` whose scene poses are ``c2w_N44``
+    [N, 4, 4]: the refined poses where the run refined them (``pose_refine``), else the scene's."""
+    if "poses" not in ck:
+        return np.asarray(c2w_N44)
+    index = {n: i for i, n in enumerate(ck["train_frames"])}
+    missing = [n for n in names if n not in index]
+    if missing:
+        raise ValueError(f"run_train_poses: {missing[:3]} are not training frames of this run")
+    pc = FramePoseCorrection(len(index))
+    pc.load_state_dict(ck["poses"])
+    sel = torch.tensor([index[n] for n in names], dtype=torch.long)
+    return pc.refined(torch.from_numpy(np.array(c2w_N44, dtype=np.float64)), sel).numpy()
 
 
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:

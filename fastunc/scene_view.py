@@ -276,12 +276,14 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
 
     from .geometry import backproject, scale_intrinsics
     from .progress import progress_bar
+    from .fit import run_train_poses
     from .scene import evenly_spaced, load_scene
     from .unerf import render_image
 
     all_names = list(ck["train_frames"])
     names = [all_names[i] for i in evenly_spaced(len(all_names), cfg.max_views)]
     frames = load_scene(fcfg.scene, downscale=fcfg.downscale, names=names).frames
+    c2w = run_train_poses(ck, [fr.name for fr in frames], np.stack([fr.c2w for fr in frames]))  # refined if it was
     H0, W0 = (int(x) for x in ck["image_hw"])
     f = min(1.0, cfg.max_side / max(H0, W0))
     h, w = max(1, round(H0 * f)), max(1, round(W0 * f))
@@ -291,13 +293,13 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
     maps = {k: [] for k in (*keys, "gt_rgb")}
     pts, prgb, csig, dsig, pview = [], [], [], [], []
     for v, fr in enumerate(progress_bar(frames, desc="render training views", unit="view", disable=not progress)):
-        r = render_image(model, grid, fcfg.march, K, fr.c2w, h, w, backend=fcfg.backend)
+        r = render_image(model, grid, fcfg.march, K, c2w[v], h, w, backend=fcfg.backend)
         r["rgb"] = np.rint(np.clip(r["rgb"], 0.0, 1.0) * 255.0).astype(np.uint8)
         for k in keys:
             maps[k].append(r[k])
         maps["gt_rgb"].append(cv2.resize(fr.rgb, (w, h), interpolation=cv2.INTER_AREA))
         keep = (r["opacity"] >= cfg.min_opacity) & (r["depth"] > 0)
-        pts.append(backproject(np.where(keep, r["depth"], 0.0), K, fr.c2w)[keep])
+        pts.append(backproject(np.where(keep, r["depth"], 0.0), K, c2w[v])[keep])
         prgb.append(r["rgb"][keep])
         csig.append(np.sqrt(np.maximum(r["color_var"][keep], 0.0)))
         dsig.append(np.sqrt(np.maximum(r["depth_var"][keep], 0.0)))
@@ -312,7 +314,7 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
             a[sub] for a in (points, point_rgb, color_sigma, depth_sigma, point_view))
     stack = {k: np.stack(v) if v else np.zeros((0, h, w) + ((3,) if k in ("rgb", "gt_rgb") else ()))
              for k, v in maps.items()}
-    return TrainingViews(names=[fr.name for fr in frames], c2w=np.stack([fr.c2w for fr in frames]), K=K,
+    return TrainingViews(names=[fr.name for fr in frames], c2w=c2w, K=K,
                          **stack, points=points, point_rgb=point_rgb, color_sigma=color_sigma,
                          depth_sigma=depth_sigma, point_view=point_view)
 

@@ -302,6 +302,18 @@ def test_fit_with_pose_refinement_resumes_and_writes_refined_poses(tiny_scene, t
     assert torch.allclose(ca["model"]["table"], cb["model"]["table"], atol=1e-5)
     names, c2w = read_poses(a / "poses_refined.txt")
     assert names == ca["train_frames"] and c2w.shape == (16, 4, 4)
+    # what candidates and the viewer use: the refined cameras of any subset, in the order asked
+    from fastunc.fit import run_train_poses
+
+    frames = {f.name: f.c2w for f in load_scene(tiny_scene, split="train").frames}
+    sub = [names[7], names[2], names[11]]
+    got = run_train_poses(ca, sub, np.stack([frames[n] for n in sub]))
+    assert np.allclose(got, c2w[[7, 2, 11]], atol=1e-6) and not np.allclose(got, np.stack([frames[n] for n in sub]))
+    plain = {k: v for k, v in ca.items() if k != "poses"}
+    assert np.array_equal(run_train_poses(plain, sub, np.stack([frames[n] for n in sub])),
+                          np.stack([frames[n] for n in sub]))
+    with pytest.raises(ValueError, match="not training frames"):
+        run_train_poses(ca, ["nope"], np.eye(4)[None])
     assert summary["pose_refinement"]["max_cm"] > 0
     # frozen during the warm-up: all 40 steps inside it leave the poses where they were
     fit(tiny_cfg(tiny_scene, c, iters=40, pose_refine=True, pose_warmup=40), progress=False)
