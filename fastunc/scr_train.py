@@ -93,8 +93,8 @@ class TrainConfig:
     aug_scale: float = 1.2  # scale drawn log-uniformly in [1/s, s]
     aug_brightness: float = 0.2  # additive brightness offset, fraction of 255
     aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
-    aug_shift: float = 0.0  # max translation, fraction of the image size (zero padding lets a CNN learn absolute
-    # image position; shifts break that)
+    aug_shift: float = 0.2  # max translation, fraction of the image size: zero padding lets a CNN learn absolute image
+    # position, shifts break that (demo 3 seeds and RedKitchen ds4: docs/RESULTS.md, "Augmentation"; 0 = off)
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored

@@ -42,7 +42,7 @@ def demo(tmp_path_factory):
 def trained(demo, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "ev"
     # 4 frames, no augmentation: a tiny net starts fitting them within 300 steps (150 were too few for the NIG loss)
-    cfg = TrainConfig(scene=str(demo), out=str(run), steps=300, seed=0, aug_rotation_deg=0, aug_scale=1.0,
+    cfg = TrainConfig(scene=str(demo), out=str(run), steps=300, seed=0, aug_rotation_deg=0, aug_scale=1.0, aug_shift=0,
                       aug_brightness=0, aug_contrast=0, **{**TINY, "every": 6})
     run_train(cfg)
     return run, cfg
