@@ -20,7 +20,8 @@ not move), optimised with the field at ``pose_lr`` (rays are corrected before ma
 positions ``o + t d`` and view directions carry the gradient to the correction, through the hash
 encoding's position gradient), with ``pose_reg * mean_i(|ω_i|^2 + |τ_i|^2)`` added.  The refined
 training poses are written to ``poses_refined.txt`` (poses.txt format) and their movement to
-``metrics.json``; scene coordinates, candidates and the TSDF still use the scene's own poses.
+``metrics.json``; candidates and the viewer take the refined cameras (:func:`run_train_poses`), while
+E-SCRNet's scene coordinates and the TSDF still use the scene's own poses.
 
 The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
 the field's density during training (cells the field finds empty are pruned; the depth prior
@@ -441,7 +442,7 @@ def make_optimizer(model: UNeRF, cfg: FitConfig, appearance: torch.nn.Module | N
         groups.append({"params": list(appearance.parameters()), "weight_decay": 0.0})
     if poses is not None:  # own learning rate (radians and metres), regularised by FramePoseCorrection.penalty
         groups.append({"params": list(poses.parameters()), "weight_decay": 0.0, "lr": cfg.pose_lr,
-                       "base_lr": cfg.pose_lr})
+                       "base_lr": cfg.pose_lr, "name": "poses"})
     for g in groups:
         g.setdefault("base_lr", cfg.lr)
     kw = dict(lr=cfg.lr, betas=(0.9, 0.99), eps=cfg.adam_eps)
@@ -616,10 +617,9 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         o, d, rgb_gt, t_gt, img = data.batch(cfg.batch_rays, gen)
         jitter = torch.rand(cfg.batch_rays, generator=gen) * 0.999
         f = _lr_factor(it, cfg)
-        for pg in opt.param_groups:
-            pg["lr"] = pg.get("base_lr", cfg.lr) * f  # checkpoints before pose_refine lack base_lr
-        if poses is not None and it < cfg.pose_warmup:
-            opt.param_groups[-1]["lr"] = 0.0  # the pose group is the last one (make_optimizer)
+        for pg in opt.param_groups:  # checkpoints before pose_refine lack base_lr; poses frozen in their warm-up
+            frozen = pg.get("name") == "poses" and it < cfg.pose_warmup
+            pg["lr"] = 0.0 if frozen else pg.get("base_lr", cfg.lr) * f
         if poses is not None:
             o, d = poses(o, d, img)
         out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, prune=cfg.train_prune,

@@ -93,8 +93,8 @@ class TrainConfig:
     aug_scale: float = 1.2  # scale drawn log-uniformly in [1/s, s]
     aug_brightness: float = 0.2  # additive brightness offset, fraction of 255
     aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
-    aug_shift: float = 0.2  # max translation, fraction of the image size: zero padding lets a CNN learn absolute image
-    # position, shifts break that (demo 3 seeds and RedKitchen ds4: docs/RESULTS.md, "Augmentation"; 0 = off)
+    aug_shift: float = 0.2  # max translation, fraction of the image size (0 = off): zero padding lets a CNN learn
+    # absolute image position, shifts break that (docs/RESULTS.md, "E-SCRNet: the gap is generalisation")
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
@@ -309,7 +309,8 @@ class SCRDataset:
 
     Augmentation (seeded by the generator passed to :meth:`sample`): in-plane rotation and scale
     about the image centre and a translation of up to ``aug_shift`` × (W, H) (the image is warped,
-    the targets are looked up at the *source* pixel of each output cell, so they stay exact), brightness and contrast.
+    the targets are looked up at the *source* pixel of each output cell, so they stay exact),
+    brightness and contrast.
 
     ``sample`` returns ``image_B3HW`` float32 (0..255), ``coords_B3hw`` float32, ``mask_Bhw`` bool,
     ``weight_Bhw`` float32, where ``h, w = H/8, W/8``.

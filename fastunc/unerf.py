@@ -250,11 +250,9 @@ def render_rays(
             keep = transmittance_cutoff(sig.contiguous(), samples.deltas, samples.packed_info,
                                         t_thresh=march.t_thresh)
             samples = truncate_samples(samples, keep)
-        x = samples.positions
-        if ray_grad:
-            ri = samples.ray_indices.long()
-            x = origins[ri] + samples.t[:, None] * dirs[ri]
-        sigma, rgb, svar = model(x, ray_sh[samples.ray_indices.long()], backend=backend)
+        ri = samples.ray_indices.long()
+        x = origins[ri] + samples.t[:, None] * dirs[ri] if ray_grad else samples.positions
+        sigma, rgb, svar = model(x, ray_sh[ri], backend=backend)
     C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
                                 samples.packed_info, t_thresh=march.t_thresh, backend=backend)
     return RayBundleOutput(C, Vc, z, Vz, O, samples.n_samples)
