@@ -5,7 +5,10 @@ Loss per ray (rays drawn uniformly over all pixels of all training images)::
     V_c = color_var + color_var_floor,   V_z = depth_var + depth_var_floor
     L_color = sg(V_c ** zeta) * mean_rgb( (C - C_gt)^2 / V_c + log V_c )     (beta-NLL, zeta in [0, 1])
     L_depth = sg(V_z ** zeta_depth) * ( (t - t_gt)^2 / V_z + log V_z )   (valid-depth pixels; t along the ray)
-    L = mean(L_color) + lambda_depth * mean_valid(L_depth)
+    L = mean(L_color) + lambda_depth * mean_valid(L_depth) + distortion * mean(D)
+
+``D`` is the Mip-NeRF 360 distortion of each ray's weights (``kernels.composite``; metres, along the
+ray): it pulls a ray's weight into one compact interval, against floaters and fog on walls.
 
 With ``appearance = "affine"`` each training frame i has its own colour transform
 ``C_i = A_i C + b_i`` (``A_i`` [3, 3] from the identity, ``b_i`` [3] from 0, centred so that they
@@ -93,6 +96,7 @@ class FitConfig:
     lambda_depth: float = 0.1  # weight of the depth NLL
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
+    distortion: float = 0.0  # weight of the Mip-NeRF 360 distortion loss (0 = off; docs/BENCHMARKS.md)
     appearance: str = "none"  # "none" or "affine": a colour transform per training frame (module docstring)
     appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
     pose_refine: bool = False  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)
@@ -127,8 +131,9 @@ class FitConfig:
         for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.lambda_depth < 0:
-            raise ValueError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
+        for name in ("lambda_depth", "distortion"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.appearance not in APPEARANCES:
             raise ValueError(f"appearance must be one of {APPEARANCES}, got {self.appearance!r}")
         for name in ("appearance_reg", "pose_lr", "pose_reg"):
@@ -394,7 +399,8 @@ def unseen_cells(frames: list[Frame], grid: OccupancyGrid, stride: int = 8, near
 
 def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig,
                color: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
-    """beta-NLL color + lambda * depth NLL (module docstring). Returns the loss and float stats.
+    """beta-NLL color + lambda * depth NLL (+ the distortion term; module docstring). Returns the loss and
+    float stats.
 
     ``color`` [R, 3]: the colour to compare with ``rgb_gt`` (default ``out.color``; the per-frame
     appearance passes the transformed one)."""
@@ -411,8 +417,12 @@ def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig,
     else:
         l_depth = torch.zeros((), dtype=l_color.dtype)
     loss = l_color + cfg.lambda_depth * l_depth
+    l_dist = out.distortion.mean() if out.distortion.numel() else out.distortion.sum()
+    if cfg.distortion > 0:
+        loss = loss + cfg.distortion * l_dist
     mse = float(se.detach().mean())
     stats = {"loss": float(loss.detach()), "l_color": float(l_color.detach()), "l_depth": float(l_depth.detach()),
+             "l_dist": float(l_dist.detach()),
              "psnr": -10.0 * math.log10(max(mse, 1e-12)),
              "depth_mae_m": float((out.depth.detach()[valid] - t_gt[valid]).abs().mean()) if bool(valid.any()) else float("nan")}
     return loss, stats
@@ -680,7 +690,8 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
 def _fit_cli(args) -> int:
     base = read_config_file(args.config) if args.config else {}
     cfg = FitConfig.from_dict(base, where=args.config or "config")
-    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance", "pose_refine"):
+    for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance", "pose_refine",
+              "distortion"):
         v = getattr(args, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -708,5 +719,7 @@ def register_cli(sub) -> None:
                    help=f"per-frame colour transform (default {FitConfig.appearance}; module docstring)")
     p.add_argument("--pose-refine", action="store_true", default=None,
                    help="optimise a camera correction per training frame (module docstring)")
+    p.add_argument("--distortion", type=float,
+                   help=f"weight of the distortion loss (default {FitConfig.distortion}; module docstring)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
     p.set_defaults(func=_fit_cli)

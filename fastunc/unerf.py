@@ -197,6 +197,7 @@ class RayBundleOutput:
     depth: torch.Tensor  # [R]
     depth_var: torch.Tensor  # [R]
     opacity: torch.Tensor  # [R]
+    distortion: torch.Tensor  # [R] Mip-NeRF 360 distortion of the ray's weights (m; see kernels.composite)
     n_samples: int = 0
     extras: dict = field(default_factory=dict)
 
@@ -253,9 +254,9 @@ def render_rays(
         ri = samples.ray_indices.long()
         x = origins[ri] + samples.t[:, None] * dirs[ri] if ray_grad else samples.positions
         sigma, rgb, svar = model(x, ray_sh[ri], backend=backend)
-    C, Vc, z, Vz, O = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
-                                samples.packed_info, t_thresh=march.t_thresh, backend=backend)
-    return RayBundleOutput(C, Vc, z, Vz, O, samples.n_samples)
+    C, Vc, z, Vz, O, D = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t,
+                                   samples.deltas, samples.packed_info, t_thresh=march.t_thresh, backend=backend)
+    return RayBundleOutput(C, Vc, z, Vz, O, D, samples.n_samples)
 
 
 def camera_rays(K: torch.Tensor, c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor):

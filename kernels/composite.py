@@ -10,6 +10,14 @@ Per ray, samples ``i = 1..N`` in front-to-back order::
     V_c = sum w_i^2 s_i                           color variance (isotropic over RGB)
     z   = sum w_i t_i                             depth (distance along the unit ray)
     V_z = sum w_i (t_i - z)^2                     depth variance
+    D   = sum_i sum_j w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i
+                                                  distortion (Mip-NeRF 360, in t-space metres)
+
+The distortion is computed in O(N) with the running sums ``W_<i = sum_{j<i} w_j``,
+``S_<i = sum_{j<i} w_j t_j`` (samples are sorted by ``t``)::
+
+    D = sum_i 2 w_i (t_i W_<i - S_<i) + 1/3 w_i^2 delta_i
+    dD/dw_i = 2 (2 t_i W_<i - 2 S_<i + z - t_i O) + 2/3 w_i delta_i     (z = sum w t, O = sum w)
 
 A ray stops at the first sample whose incoming transmittance ``T_i`` is below ``t_thresh``
 (that sample and all later ones contribute nothing); forward and backward stop at the same
@@ -18,7 +26,7 @@ sample because the backward reuses the forward's per-ray sample count.
 Backward (hand-written), with ``g_i = dL/dw_i`` taking all ``w`` as independent::
 
     g_i = <dL/dC, c_i> + 2 w_i s_i dL/dV_c + t_i dL/dz + dL/dO
-          + dL/dV_z * [ (t_i - z)^2 - 2 t_i z (1 - O) ]
+          + dL/dV_z * [ (t_i - z)^2 - 2 t_i z (1 - O) ] + dL/dD * dD/dw_i
     dL/dsigma_k = delta_k * ( T_{k+1} g_k - sum_{i>k} w_i g_i )
     dL/dc_i = w_i dL/dC,        dL/ds_i = w_i^2 dL/dV_c
 
@@ -75,8 +83,9 @@ def composite(
     *,
     t_thresh: float = DEFAULT_T_THRESH,
     backend: str = "taichi",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity
+    and distortion.
 
     Args:
         sigmas: [S] densities (>= 0), float32 or float64.
@@ -89,12 +98,13 @@ def composite(
         backend: ``"taichi"`` (hand-written Taichi kernels) or ``"torch"`` (:func:`composite_torch`).
 
     Returns:
-        color [R, 3], color_var [R], depth [R], depth_var [R], opacity [R].
+        color [R, 3], color_var [R], depth [R], depth_var [R], opacity [R], distortion [R] (m; the
+        Mip-NeRF 360 regulariser of the ray's weights, a loss term when wanted: costs nothing unused).
 
     Example:
         >>> info = torch.tensor([[0, 2]], dtype=torch.int32)
         >>> s = torch.tensor([1.0, 2.0]); t = torch.tensor([1.0, 1.5]); d = torch.full((2,), 0.5)
-        >>> C, Vc, z, Vz, O = composite(s, torch.rand(2, 3), torch.full((2,), 0.01), t, d, info)
+        >>> C, Vc, z, Vz, O, D = composite(s, torch.rand(2, 3), torch.full((2,), 0.01), t, d, info)
     """
     check_backend(backend)
     _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh)
@@ -114,12 +124,13 @@ def composite_torch(
     packed_info: torch.Tensor,  # [R, 2] int32
     *,
     t_thresh: float = DEFAULT_T_THRESH,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pure-PyTorch twin of :func:`composite` (same signature and outputs; autograd backward).
 
     Works on a padded ``[R, max_count]`` copy of the samples: the transmittance is an exclusive
     running product of ``exp(-sigma * delta)`` (the kernel's multiply order), early termination
-    uses the same threshold. Used as the test oracle and the ``backend="torch"`` fallback.
+    uses the same threshold; the distortion uses the running-sum form (exclusive cumulative sums).
+    Used as the test oracle and the ``backend="torch"`` fallback.
     """
     _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh)
     dev, dt = sigmas.device, sigmas.dtype
@@ -148,7 +159,10 @@ def composite_torch(
     color_var = (w * w * sv).sum(1)
     depth = (w * tt).sum(1)
     depth_var = (w * (tt - depth[:, None]) ** 2).sum(1)
-    return color, color_var, depth, depth_var, opacity
+    w_before = torch.cumsum(w, 1) - w  # W_<i
+    s_before = torch.cumsum(w * tt, 1) - w * tt  # S_<i
+    distortion = (2.0 * w * (tt * w_before - s_before) + w * w * dl / 3.0).sum(1)
+    return color, color_var, depth, depth_var, opacity, distortion
 
 
 # --------------------------------------------------------------------------------------------
@@ -171,7 +185,7 @@ def _kernels(dtype: torch.dtype):
         t_thresh: real,
         color: arr2, scalars: arr2, tw: arr2, n_used: iarr1,
     ):
-        # scalars: [4, R] rows color_var, depth, depth_var, opacity; tw: [2, S] rows T_i, w_i
+        # scalars: [5, R] rows color_var, depth, depth_var, opacity, distortion; tw: [2, S] rows T_i, w_i
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
             count = packed_info[r, 1]
@@ -200,9 +214,16 @@ def _kernels(dtype: torch.dtype):
                 T *= e
                 used += 1
             vz = ti.cast(0.0, real)
+            dist = ti.cast(0.0, real)
+            wb = ti.cast(0.0, real)  # W_<i
+            sb = ti.cast(0.0, real)  # S_<i
             for k in range(used):  # second pass (cache-hot): centred sum avoids E[t^2] - z^2 cancellation
                 i = start + k
-                vz += tw[1, i] * (t[i] - z) * (t[i] - z)
+                w = tw[1, i]
+                vz += w * (t[i] - z) * (t[i] - z)
+                dist += 2.0 * w * (t[i] * wb - sb) + w * w * deltas[i] / 3.0
+                wb += w
+                sb += w * t[i]
             color[r, 0] = cr
             color[r, 1] = cg
             color[r, 2] = cb
@@ -210,6 +231,7 @@ def _kernels(dtype: torch.dtype):
             scalars[1, r] = z
             scalars[2, r] = vz
             scalars[3, r] = o
+            scalars[4, r] = dist
             n_used[r] = used
 
     @ti.kernel
@@ -218,7 +240,7 @@ def _kernels(dtype: torch.dtype):
         scalars: arr2, tw: arr2, n_used: iarr1, g_color: arr2, g_scalars: arr2,
         v_sigmas: arr1, v_rgbs: arr2, v_svars: arr1,
     ):
-        # g_scalars: [4, R] rows dL/dV_c, dL/dz, dL/dV_z, dL/dO (the layout of the forward's scalars)
+        # g_scalars: [5, R] rows dL/dV_c, dL/dz, dL/dV_z, dL/dO, dL/dD (the layout of the forward's scalars)
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
             count = packed_info[r, 1]
@@ -232,6 +254,9 @@ def _kernels(dtype: torch.dtype):
             gz = g_scalars[1, r]
             gvz = g_scalars[2, r]
             go = g_scalars[3, r]
+            gd = g_scalars[4, r]
+            wb = ti.cast(0.0, real)  # W_<i
+            sb = ti.cast(0.0, real)  # S_<i
             # sweep 1, front to back (streams the inputs): g_i (kept in v_sigmas), dL/dc, dL/ds
             for k in range(used):
                 i = start + k
@@ -243,7 +268,10 @@ def _kernels(dtype: torch.dtype):
                     + ti_ * gz
                     + go
                     + gvz * ((ti_ - z) * (ti_ - z) - 2.0 * ti_ * z * (1.0 - o))
+                    + gd * (2.0 * (2.0 * (ti_ * wb - sb) + z - ti_ * o) + 2.0 * w * deltas[i] / 3.0)  # 2/3 as one literal would be f32
                 )
+                wb += w
+                sb += w * ti_
                 v_rgbs[i, 0] = w * gcr
                 v_rgbs[i, 1] = w * gcg
                 v_rgbs[i, 2] = w * gcb
@@ -275,24 +303,24 @@ class _Composite(torch.autograd.Function):
         n_rays = packed_info.shape[0]
         kw = dict(dtype=sigmas.dtype, device=sigmas.device)
         color = torch.zeros((n_rays, 3), **kw)
-        scalars = torch.zeros((4, n_rays), **kw)  # color_var, depth, depth_var, opacity: rows stay contiguous
+        scalars = torch.zeros((5, n_rays), **kw)  # color_var, depth, depth_var, opacity, distortion: rows contiguous
         tw = torch.empty((2, sigmas.shape[0]), **kw)  # T_i, w_i; only the used samples are written and read
         n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
         c, v = rgbs.detach(), svars.detach()
         if n_rays > 0:
             fwd(sigmas.detach(), c, v, t, deltas, packed_info, t_thresh, color, scalars, tw, n_used)
         ctx.save_for_backward(c, v, t, deltas, packed_info, scalars, tw, n_used)
-        color_var, depth, depth_var, opacity = scalars
-        return color, color_var, depth, depth_var, opacity
+        color_var, depth, depth_var, opacity, distortion = scalars
+        return color, color_var, depth, depth_var, opacity, distortion
 
     @staticmethod
-    def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity):
+    def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity, g_distortion):
         c, v, t, deltas, packed_info, scalars, tw, n_used = ctx.saved_tensors
         _, bwd = _kernels(c.dtype)
         n_rays = packed_info.shape[0]
         g_color = c.new_zeros((n_rays, 3)) if g_color is None else g_color.contiguous()
         g_scalars = torch.stack([c.new_zeros(n_rays) if gi is None else gi
-                                 for gi in (g_color_var, g_depth, g_depth_var, g_opacity)])
+                                 for gi in (g_color_var, g_depth, g_depth_var, g_opacity, g_distortion)])
         # fresh gradient buffers every call (never a parameter's own .grad). The kernel writes every
         # sample of every ray, so when the rays tile the packed arrays (what the marcher emits) the
         # buffers need no zero fill; otherwise samples outside every ray must read zero.

@@ -100,6 +100,19 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_scene, tmp_path,
     assert all(torch.isfinite(v).all() for v in ck["model"].values())
 
 
+def test_distortion_loss_concentrates_the_weights(tiny_scene, tmp_path):
+    """Same seed and steps with and without the distortion term: with it the training rays end with a
+    smaller distortion (compact weights) and the loss is the NLL plus the weighted term."""
+    ends = {}
+    for w in (0.0, 1.0):
+        out = tmp_path / f"d{w}"
+        summary = fit(tiny_cfg(tiny_scene, out, iters=80, distortion=w), progress=False)
+        last = summary["history"][-1]
+        ends[w] = float(np.mean([h["l_dist"] for h in summary["history"][-3:]]))
+        assert np.isfinite(last["l_dist"]) and last["l_dist"] > 0
+    assert ends[1.0] < 0.8 * ends[0.0], ends
+
+
 def test_bad_run_folders_and_configs(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such run folder"):
         load_run(tmp_path / "missing")
@@ -116,6 +129,8 @@ def test_bad_run_folders_and_configs(tmp_path):
         FitConfig.from_dict({"march": {"stepp": 0.1}})
     with pytest.raises(ValueError, match="zeta"):
         FitConfig(zeta=2.0).validate()
+    with pytest.raises(ValueError, match="distortion"):
+        FitConfig(distortion=-0.1).validate()
     bad = tmp_path / "c.json"
     bad.write_text("{\n  \"iters\": 3,\n}")
     with pytest.raises(ValueError, match="c.json:3"):

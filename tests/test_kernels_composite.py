@@ -48,7 +48,7 @@ def test_three_samples_by_hand():
     t = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
     info = torch.tensor([[0, 3]], dtype=torch.int32)
     for backend in ("taichi", "torch"):
-        C, Vc, z, Vz, O = composite(sig, rgb, sv, t, d, info, backend=backend)
+        C, Vc, z, Vz, O, D = composite(sig, rgb, sv, t, d, info, backend=backend)
         w = torch.tensor([1 / 2, 1 / 4, 3 / 16], dtype=torch.float64)
         assert torch.allclose(O, torch.tensor([15 / 16], dtype=torch.float64))
         assert torch.allclose(C[0], w)  # one-hot colors pick each weight
@@ -56,6 +56,54 @@ def test_three_samples_by_hand():
         zz = 1 / 2 + 2 / 4 + 9 / 16
         assert torch.allclose(z, torch.tensor([zz], dtype=torch.float64))
         assert torch.allclose(Vz, (w * (t - zz) ** 2).sum().reshape(1))
+        # 2 (w1 w2 * 1 + w1 w3 * 2 + w2 w3 * 1) + (w1^2 + w2^2 + w3^2) / 3 = 23/32 + 89/768
+        assert torch.allclose(D, torch.tensor([641 / 768], dtype=torch.float64))
+
+
+def distortion_pairwise(sigmas, t, deltas, packed_info, t_thresh=1e-4):
+    """Independent float64 reference: the Mip-NeRF 360 double sum, ray by ray in plain Python
+    loops over the samples the ray uses (stops at the first one with T < t_thresh)."""
+    out = []
+    for start, count in packed_info.tolist():
+        T, w, ts, ds = 1.0, [], [], []
+        for i in range(start, start + count):
+            if T < t_thresh:
+                break
+            a = 1.0 - math.exp(-float(sigmas[i]) * float(deltas[i]))
+            w.append(T * a)
+            ts.append(float(t[i]))
+            ds.append(float(deltas[i]))
+            T *= 1.0 - a
+        d = sum(wi * wj * abs(ti - tj) for wi, ti in zip(w, ts) for wj, tj in zip(w, ts))
+        out.append(d + sum(wi * wi * di for wi, di in zip(w, ds)) / 3.0)
+    return torch.tensor(out, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_distortion_matches_the_pairwise_double_sum(seed):
+    g = torch.Generator().manual_seed(200 + seed)
+    counts = torch.randint(0, 40, (23,), generator=g).tolist()
+    counts[:3] = [0, 1, 30]
+    sig, rgb, sv, t, dl, info = make_batch(counts, torch.float64, seed=seed, terminate_ray=2)
+    ref = distortion_pairwise(sig, t, dl, info)
+    for backend in ("taichi", "torch"):
+        D = composite(sig, rgb, sv, t, dl, info, backend=backend)[5]
+        assert rel_err(D, ref) < RTOL_F64, backend
+    D32 = composite(sig.float(), rgb.float(), sv.float(), t.float(), dl.float(), info)[5]
+    assert rel_err(D32.double(), ref) < RTOL_F32
+
+
+def test_distortion_gradient_alone_float64_and_its_descent():
+    """The distortion's own gradient (the other outputs unused, their gradients None) against finite
+    differences; a step against it concentrates the weights (D falls)."""
+    sig, rgb, sv, t, dl, info = make_batch([0, 1, 5, 40, 7], torch.float64, seed=7, terminate_ray=2)
+    s = sig.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: composite(x, rgb, sv, t, dl, info)[5], [s], eps=1e-6, atol=1e-8,
+                                    rtol=1e-6)
+    D = composite(s, rgb, sv, t, dl, info)[5]
+    (g,) = torch.autograd.grad(D.sum(), s)
+    D2 = composite((sig - 1e-3 * g).clamp(min=0), rgb, sv, t, dl, info)[5]
+    assert float(D2.sum()) < float(D.sum())
 
 
 def test_gradcheck_finite_differences_float64():
@@ -87,7 +135,7 @@ def test_kernel_matches_twin(dtype, rtol, seed):
         grads = torch.autograd.grad(loss, xs)
         results.append((outs, grads))
     (ko, kg), (ro, rg) = results
-    names = ["color", "color_var", "depth", "depth_var", "opacity"]
+    names = ["color", "color_var", "depth", "depth_var", "opacity", "distortion"]
     for name, a, b in zip(names, ko, ro):
         assert rel_err(a, b) < rtol, name
     for name, a, b in zip(["sigmas", "rgbs", "svars"], kg, rg):
@@ -112,13 +160,14 @@ def test_early_termination_ignores_later_samples():
 def test_empty_density_and_empty_batch():
     sig, rgb, sv, t, dl, info = make_batch([5, 0, 3], torch.float64, seed=4)
     sig = torch.zeros_like(sig).requires_grad_()
-    C, Vc, z, Vz, O = composite(sig, rgb, sv, t, dl, info)
+    C, Vc, z, Vz, O, D = composite(sig, rgb, sv, t, dl, info)
+    assert torch.equal(D, torch.zeros(3, dtype=torch.float64))
     assert torch.equal(O, torch.zeros(3, dtype=torch.float64)) and torch.equal(C, torch.zeros(3, 3, dtype=torch.float64))
     (C.sum() + O.sum()).backward()
     assert torch.isfinite(sig.grad).all() and (sig.grad[:5] > 0).all()  # adding density adds opacity
     e = torch.zeros(0, dtype=torch.float32)
     outs = composite(e, torch.zeros(0, 3), e, e, e, torch.zeros(0, 2, dtype=torch.int32))
-    assert [o.shape[0] for o in outs] == [0] * 5
+    assert [o.shape[0] for o in outs] == [0] * 6
 
 
 def test_backward_twice_accumulates_exactly_twice():
