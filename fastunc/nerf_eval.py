@@ -1,7 +1,8 @@
 """``fastunc eval RUN``: held-out quality of a U-NeRF fit and of its uncertainty.
 
 Per held-out frame the model renders RGB, colour variance, z-depth and depth variance. We report
-mean per-frame PSNR, depth MAE / RMSE over valid pixels, and for colour and depth the AUSE of
+mean per-frame PSNR, depth MAE / RMSE over valid pixels (of the mean depth ``z = sum w t`` and, as
+``median_depth_*``, of the median-depth render), and for colour and depth the AUSE of
 the predicted variance (:mod:`fastunc.metrics`; per frame, then averaged) next to the AUSE of
 a random ordering, plus the Spearman correlation of uncertainty and error over all pixels.
 Colour error per pixel = mean over RGB of the squared error; depth error = squared z error.
@@ -51,7 +52,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     per = {k: [] for k in ("psnr", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
     pool = {k: [] for k in ("ce", "cv", "de", "dv")}
-    abs_err = []
+    abs_err, abs_err_med = [], []
     out_dir = Path(cfg.run) / "eval"
     t0 = time.perf_counter()
     for i, f in enumerate(progress_bar(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
@@ -71,6 +72,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         de = ((r["depth"].ravel() - f.depth.ravel()) ** 2)[valid]
         dv = r["depth_var"].ravel()[valid]
         abs_err.append(np.sqrt(de))
+        abs_err_med.append(np.abs(r["depth_median"].ravel() - f.depth.ravel())[valid])
         if de.size:
             a = ause(de, dv, cfg.ause_steps)
             per["ause_depth"].append(a["ause"])
@@ -92,10 +94,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "psnr": float(np.mean(per["psnr"])),
         "psnr_affine": float(np.mean(per["psnr_affine"])),
         # the tail: a mean far above the median means a few pixels (edges, floaters, holes) carry the MAE
-        **({"depth_mae_m": float(abs_all.mean()), "depth_rmse_m": float(np.sqrt((abs_all ** 2).mean())),
-            "depth_median_m": float(np.median(abs_all)), "depth_p95_m": float(np.quantile(abs_all, 0.95))}
-           if abs_all.size else dict.fromkeys(("depth_mae_m", "depth_rmse_m", "depth_median_m", "depth_p95_m"),
-                                              float("nan"))),
+        **_abs_stats(abs_all, "depth"),
+        # the same errors of the median-depth render (unerf.render_image's depth_median)
+        **_abs_stats(np.concatenate(abs_err_med), "median_depth"),
         **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k not in ("psnr", "psnr_affine")},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
@@ -117,12 +118,22 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     return res
 
 
+def _abs_stats(err: np.ndarray, prefix: str) -> dict:
+    """MAE, RMSE, median and 95th percentile (m) of absolute depth errors [N], keyed ``{prefix}_mae_m`` ..."""
+    keys = [f"{prefix}_{k}_m" for k in ("mae", "rmse", "median", "p95")]
+    if not err.size:
+        return dict.fromkeys(keys, float("nan"))
+    vals = (err.mean(), np.sqrt((err ** 2).mean()), np.median(err), np.quantile(err, 0.95))
+    return {k: float(v) for k, v in zip(keys, vals)}
+
+
 def _cli(args) -> int:
     res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json))
     print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB ({res['psnr_affine']:.2f} dB "
           f"after a per-image affine colour fit), depth MAE "
           f"{100 * res['depth_mae_m']:.2f} cm (median {100 * res['depth_median_m']:.2f}, 95th percentile "
-          f"{100 * res['depth_p95_m']:.2f}), RMSE {100 * res['depth_rmse_m']:.2f} cm")
+          f"{100 * res['depth_p95_m']:.2f}), RMSE {100 * res['depth_rmse_m']:.2f} cm; median-depth render MAE "
+          f"{100 * res['median_depth_mae_m']:.2f} cm (95th percentile {100 * res['median_depth_p95_m']:.2f})")
     print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "
           f"depth {res['ause_depth']:.3f} (random {res['ause_depth_random']:.3f}); Spearman color "
           f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")

@@ -198,6 +198,7 @@ class RayBundleOutput:
     depth_var: torch.Tensor  # [R]
     opacity: torch.Tensor  # [R]
     distortion: torch.Tensor  # [R] Mip-NeRF 360 distortion of the ray's weights (m; see kernels.composite)
+    depth_median: torch.Tensor  # [R] median of the ray's weights along the ray (no gradient)
     n_samples: int = 0
     extras: dict = field(default_factory=dict)
 
@@ -254,9 +255,10 @@ def render_rays(
         ri = samples.ray_indices.long()
         x = origins[ri] + samples.t[:, None] * dirs[ri] if ray_grad else samples.positions
         sigma, rgb, svar = model(x, ray_sh[ri], backend=backend)
-    C, Vc, z, Vz, O, D = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t,
-                                   samples.deltas, samples.packed_info, t_thresh=march.t_thresh, backend=backend)
-    return RayBundleOutput(C, Vc, z, Vz, O, D, samples.n_samples)
+    c = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
+                  samples.packed_info, t_thresh=march.t_thresh, backend=backend)
+    return RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion, c.depth_median,
+                           samples.n_samples)
 
 
 def camera_rays(K: torch.Tensor, c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
@@ -323,13 +325,14 @@ def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, 
 
     Returns:
         numpy float32 arrays: ``rgb`` [H, W, 3], ``color_var`` [H, W], ``depth`` [H, W] (z-depth, m),
-        ``depth_var`` [H, W] (m^2, of the z-depth), ``opacity`` [H, W].
+        ``depth_var`` [H, W] (m^2, of the z-depth), ``opacity`` [H, W], ``depth_median`` [H, W] (z-depth of
+        the median of each ray's weights: sharp at depth edges where ``depth`` averages; 0 where empty).
     """
     K = torch.as_tensor(K, dtype=torch.float32)
     c2w = torch.as_tensor(c2w, dtype=torch.float32)
     v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     u, v = u.reshape(-1), v.reshape(-1)
-    outs = {k: [] for k in ("rgb", "color_var", "depth", "depth_var", "opacity")}
+    outs = {k: [] for k in ("rgb", "color_var", "depth", "depth_var", "opacity", "depth_median")}
     diag = float((grid.aabb[3:] - grid.aabb[:3]).norm())
     for s in range(0, u.shape[0], chunk):
         o, d, dz = camera_rays(K, c2w, u[s : s + chunk], v[s : s + chunk])
@@ -343,5 +346,6 @@ def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, 
         outs["depth"].append(r.depth * dz)
         outs["depth_var"].append(vz * dz * dz)
         outs["opacity"].append(r.opacity)
+        outs["depth_median"].append(r.depth_median * dz)
     shapes = {"rgb": (H, W, 3)}
     return {k: torch.cat(vs).reshape(shapes.get(k, (H, W))).float().numpy() for k, vs in outs.items()}

@@ -12,6 +12,11 @@ Per ray, samples ``i = 1..N`` in front-to-back order::
     V_z = sum w_i (t_i - z)^2                     depth variance
     D   = sum_i sum_j w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i
                                                   distortion (Mip-NeRF 360, in t-space metres)
+    z_med = t_m, m the first sample with sum_{i<=m} w_i >= O / 2
+                                                  median depth (not differentiable; 0 where O = 0)
+
+The median depth is the median of the ray's normalised weight distribution: at a depth edge it
+picks the foreground or the background surface where ``z`` averages them into a depth in between.
 
 The distortion is computed in O(N) with the running sums ``W_<i = sum_{j<i} w_j``,
 ``S_<i = sum_{j<i} w_j t_j`` (samples are sorted by ``t``)::
@@ -49,14 +54,27 @@ Differentiable w.r.t. ``sigmas``, ``rgbs`` and ``svars``; ``t`` and ``deltas`` a
 import functools  # no `from __future__ import annotations`: Taichi reads real annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 
 from .runtime import check_backend, check_packed_info, check_tensor, init_taichi, kernel_device
 
-__all__ = ["composite", "composite_torch", "transmittance_cutoff"]
+__all__ = ["Composited", "composite", "composite_torch", "transmittance_cutoff"]
 
 DEFAULT_T_THRESH = 1e-4
+
+
+class Composited(NamedTuple):
+    """Per-ray outputs of :func:`composite` (R rays; distances along the unit ray, metres)."""
+
+    color: torch.Tensor  # [R, 3]
+    color_var: torch.Tensor  # [R]
+    depth: torch.Tensor  # [R] mean depth z = sum w t
+    depth_var: torch.Tensor  # [R]
+    opacity: torch.Tensor  # [R]
+    distortion: torch.Tensor  # [R]
+    depth_median: torch.Tensor  # [R] no gradient
 
 
 def _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh):
@@ -83,9 +101,9 @@ def composite(
     *,
     t_thresh: float = DEFAULT_T_THRESH,
     backend: str = "taichi",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> "Composited":
     """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity
-    and distortion.
+    distortion and median depth.
 
     Args:
         sigmas: [S] densities (>= 0), float32 or float64.
@@ -98,8 +116,9 @@ def composite(
         backend: ``"taichi"`` (hand-written Taichi kernels) or ``"torch"`` (:func:`composite_torch`).
 
     Returns:
-        color [R, 3], color_var [R], depth [R], depth_var [R], opacity [R], distortion [R] (m; the
-        Mip-NeRF 360 regulariser of the ray's weights, a loss term when wanted: costs nothing unused).
+        A :class:`Composited` (a named tuple): color [R, 3], color_var [R], depth [R], depth_var [R],
+        opacity [R], distortion [R] (m; the Mip-NeRF 360 regulariser of the ray's weights, a loss term
+        when wanted) and depth_median [R] (no gradient).
 
     Example:
         >>> info = torch.tensor([[0, 2]], dtype=torch.int32)
@@ -112,7 +131,7 @@ def composite(
         return composite_torch(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh=t_thresh)
     init_taichi()
     check_tensor("sigmas", sigmas, device=kernel_device())
-    return _Composite.apply(sigmas, rgbs, svars, t, deltas, packed_info, float(t_thresh))
+    return Composited(*_Composite.apply(sigmas, rgbs, svars, t, deltas, packed_info, float(t_thresh)))
 
 
 def composite_torch(
@@ -124,7 +143,7 @@ def composite_torch(
     packed_info: torch.Tensor,  # [R, 2] int32
     *,
     t_thresh: float = DEFAULT_T_THRESH,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> "Composited":
     """Pure-PyTorch twin of :func:`composite` (same signature and outputs; autograd backward).
 
     Works on a padded ``[R, max_count]`` copy of the samples: the transmittance is an exclusive
@@ -162,7 +181,13 @@ def composite_torch(
     w_before = torch.cumsum(w, 1) - w  # W_<i
     s_before = torch.cumsum(w * tt, 1) - w * tt  # S_<i
     distortion = (2.0 * w * (tt * w_before - s_before) + w * w * dl / 3.0).sum(1)
-    return color, color_var, depth, depth_var, opacity, distortion
+    depth_median = torch.zeros_like(opacity.detach())
+    if width:  # the first used sample whose cumulative weight reaches O / 2
+        with torch.no_grad():
+            reached = alive & (torch.cumsum(w, 1) >= 0.5 * opacity[:, None]) & (opacity[:, None] > 0)
+            m = reached.int().argmax(1)
+            depth_median = torch.where(reached.any(1), tt.gather(1, m[:, None])[:, 0], depth_median)
+    return Composited(color, color_var, depth, depth_var, opacity, distortion, depth_median)
 
 
 # --------------------------------------------------------------------------------------------
@@ -185,7 +210,8 @@ def _kernels(dtype: torch.dtype):
         t_thresh: real,
         color: arr2, scalars: arr2, tw: arr2, n_used: iarr1,
     ):
-        # scalars: [5, R] rows color_var, depth, depth_var, opacity, distortion; tw: [2, S] rows T_i, w_i
+        # scalars: [6, R] rows color_var, depth, depth_var, opacity, distortion, median depth;
+        # tw: [2, S] rows T_i, w_i
         for r in range(packed_info.shape[0]):
             start = packed_info[r, 0]
             count = packed_info[r, 1]
@@ -217,6 +243,8 @@ def _kernels(dtype: torch.dtype):
             dist = ti.cast(0.0, real)
             wb = ti.cast(0.0, real)  # W_<i
             sb = ti.cast(0.0, real)  # S_<i
+            zmed = ti.cast(0.0, real)
+            found = 0
             for k in range(used):  # second pass (cache-hot): centred sum avoids E[t^2] - z^2 cancellation
                 i = start + k
                 w = tw[1, i]
@@ -224,6 +252,9 @@ def _kernels(dtype: torch.dtype):
                 dist += 2.0 * w * (t[i] * wb - sb) + w * w * deltas[i] / 3.0
                 wb += w
                 sb += w * t[i]
+                if found == 0 and o > 0.0 and wb >= 0.5 * o:
+                    zmed = t[i]
+                    found = 1
             color[r, 0] = cr
             color[r, 1] = cg
             color[r, 2] = cb
@@ -232,6 +263,7 @@ def _kernels(dtype: torch.dtype):
             scalars[2, r] = vz
             scalars[3, r] = o
             scalars[4, r] = dist
+            scalars[5, r] = zmed
             n_used[r] = used
 
     @ti.kernel
@@ -303,24 +335,25 @@ class _Composite(torch.autograd.Function):
         n_rays = packed_info.shape[0]
         kw = dict(dtype=sigmas.dtype, device=sigmas.device)
         color = torch.zeros((n_rays, 3), **kw)
-        scalars = torch.zeros((5, n_rays), **kw)  # color_var, depth, depth_var, opacity, distortion: rows contiguous
+        scalars = torch.zeros((6, n_rays), **kw)  # color_var, depth, depth_var, opacity, distortion, median: rows
         tw = torch.empty((2, sigmas.shape[0]), **kw)  # T_i, w_i; only the used samples are written and read
         n_used = torch.zeros(n_rays, dtype=torch.int32, device=sigmas.device)
         c, v = rgbs.detach(), svars.detach()
         if n_rays > 0:
             fwd(sigmas.detach(), c, v, t, deltas, packed_info, t_thresh, color, scalars, tw, n_used)
         ctx.save_for_backward(c, v, t, deltas, packed_info, scalars, tw, n_used)
-        color_var, depth, depth_var, opacity, distortion = scalars
-        return color, color_var, depth, depth_var, opacity, distortion
+        color_var, depth, depth_var, opacity, distortion, depth_median = scalars
+        ctx.mark_non_differentiable(depth_median)
+        return color, color_var, depth, depth_var, opacity, distortion, depth_median
 
     @staticmethod
-    def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity, g_distortion):
+    def backward(ctx, g_color, g_color_var, g_depth, g_depth_var, g_opacity, g_distortion, g_median):
         c, v, t, deltas, packed_info, scalars, tw, n_used = ctx.saved_tensors
         _, bwd = _kernels(c.dtype)
         n_rays = packed_info.shape[0]
         g_color = c.new_zeros((n_rays, 3)) if g_color is None else g_color.contiguous()
         g_scalars = torch.stack([c.new_zeros(n_rays) if gi is None else gi
-                                 for gi in (g_color_var, g_depth, g_depth_var, g_opacity, g_distortion)])
+                                 for gi in (g_color_var, g_depth, g_depth_var, g_opacity, g_distortion)])  # [5, R]
         # fresh gradient buffers every call (never a parameter's own .grad). The kernel writes every
         # sample of every ray, so when the rays tile the packed arrays (what the marcher emits) the
         # buffers need no zero fill; otherwise samples outside every ray must read zero.

@@ -43,7 +43,9 @@ def _row(name, overrides, args, q):
            "train_frames": summary["train_frames"], "image_hw": summary["image_hw"]}
     if overrides.get("backend") != "torch":
         ev = evaluate(EvalConfig(run=cfg.out, split="test", max_frames=args.eval_frames), progress=False)
-        res.update({k: ev[k] for k in ("psnr", "depth_mae_m", "depth_rmse_m", "ause_color", "ause_color_random",
+        res.update({k: ev[k] for k in ("psnr", "psnr_affine", "depth_mae_m", "depth_rmse_m", "depth_median_m",
+                                      "depth_p95_m", "median_depth_mae_m", "median_depth_p95_m", "ause_color",
+                                      "ause_color_random",
                                       "ause_depth", "ause_depth_random", "spearman_color", "spearman_depth",
                                       "n_frames")})
     res["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6

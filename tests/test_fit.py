@@ -49,7 +49,7 @@ def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["iters"] == 120 and len(m["history"]) == 12 and summary["train_seconds"] > 0
     res = evaluate(EvalConfig(run=str(out), split="test"), progress=False)
-    for k in ("psnr", "depth_mae_m", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random",
+    for k in ("psnr", "depth_mae_m", "median_depth_mae_m", "median_depth_p95_m", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random",
               "train_seconds"):
         assert np.isfinite(res[k]), k
     assert res["depth_median_m"] <= res["depth_p95_m"] and res["depth_median_m"] <= 2 * res["depth_mae_m"]

@@ -48,7 +48,7 @@ def test_three_samples_by_hand():
     t = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
     info = torch.tensor([[0, 3]], dtype=torch.int32)
     for backend in ("taichi", "torch"):
-        C, Vc, z, Vz, O, D = composite(sig, rgb, sv, t, d, info, backend=backend)
+        C, Vc, z, Vz, O, D, zm = composite(sig, rgb, sv, t, d, info, backend=backend)
         w = torch.tensor([1 / 2, 1 / 4, 3 / 16], dtype=torch.float64)
         assert torch.allclose(O, torch.tensor([15 / 16], dtype=torch.float64))
         assert torch.allclose(C[0], w)  # one-hot colors pick each weight
@@ -58,6 +58,63 @@ def test_three_samples_by_hand():
         assert torch.allclose(Vz, (w * (t - zz) ** 2).sum().reshape(1))
         # 2 (w1 w2 * 1 + w1 w3 * 2 + w2 w3 * 1) + (w1^2 + w2^2 + w3^2) / 3 = 23/32 + 89/768
         assert torch.allclose(D, torch.tensor([641 / 768], dtype=torch.float64))
+        assert torch.equal(zm, torch.tensor([1.0], dtype=torch.float64))  # w1 = 1/2 >= O/2 = 15/32
+
+
+def median_depth_loop(sigmas, t, deltas, packed_info, t_thresh=1e-4):
+    """Independent float64 reference of the median depth: per ray, the weights in a Python loop, then
+    the first sample whose cumulative weight reaches half the opacity; also returns, per ray, how far
+    that cumulative weight is from O/2 at the nearest sample (ties closer than float32 can tell)."""
+    out, margin = [], []
+    for start, count in packed_info.tolist():
+        T, w, ts = 1.0, [], []
+        for i in range(start, start + count):
+            if T < t_thresh:
+                break
+            a = 1.0 - math.exp(-float(sigmas[i]) * float(deltas[i]))
+            w.append(T * a)
+            ts.append(float(t[i]))
+            T *= 1.0 - a
+        o = sum(w)
+        cum = [sum(w[: k + 1]) for k in range(len(w))]
+        pick = next((ts[k] for k in range(len(w)) if o > 0 and cum[k] >= 0.5 * o), 0.0)
+        out.append(pick)
+        margin.append(min((abs(c - 0.5 * o) for c in cum), default=1.0))
+    return torch.tensor(out, dtype=torch.float64), torch.tensor(margin, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_median_depth_matches_a_loop_reference(seed):
+    g = torch.Generator().manual_seed(300 + seed)
+    counts = torch.randint(0, 60, (41,), generator=g).tolist()
+    counts[:3] = [0, 1, 30]
+    sig, rgb, sv, t, dl, info = make_batch(counts, torch.float64, seed=seed, terminate_ray=2)
+    sig[info[5, 0]:info[5, 0] + info[5, 1]] = 0.0  # an empty ray: median depth 0 like the mean
+    ref, margin = median_depth_loop(sig, t, dl, info)
+    for backend in ("taichi", "torch"):
+        zm = composite(sig, rgb, sv, t, dl, info, backend=backend).depth_median
+        assert torch.equal(zm, ref), backend
+        zm32 = composite(sig.float(), rgb.float(), sv.float(), t.float(), dl.float(), info,
+                         backend=backend).depth_median.double()
+        clear = margin > 1e-5  # rays whose half-opacity crossing float32 resolves
+        assert clear.float().mean() > 0.9 and torch.allclose(zm32[clear], ref[clear], rtol=1e-6), backend
+    # it lies on the ray's used samples, inside the samples' range; the terminated ray's before termination
+    s2, c2 = info[2].tolist()
+    assert t[s2] <= ref[2] <= t[s2 + 2]
+
+
+def test_median_depth_picks_a_surface_where_the_mean_averages_two():
+    """Half the weight on a surface at 1 m, half on one at 3 m (a depth edge): the mean says 2 m, the
+    median one of the surfaces; no gradient flows from it."""
+    t = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    d = torch.ones(2, dtype=torch.float64)
+    sig = torch.tensor([math.log(2), 40.0], dtype=torch.float64, requires_grad=True)  # w = [1/2, ~1/2]
+    info = torch.tensor([[0, 2]], dtype=torch.int32)
+    rgb, sv = torch.rand(2, 3, dtype=torch.float64), torch.full((2,), 0.01, dtype=torch.float64)
+    for backend in ("taichi", "torch"):
+        out = composite(sig, rgb, sv, t, d, info, backend=backend)
+        assert abs(float(out.depth.detach()) - 2.0) < 1e-9 and float(out.depth_median) == 1.0
+        assert not out.depth_median.requires_grad
 
 
 def distortion_pairwise(sigmas, t, deltas, packed_info, t_thresh=1e-4):
@@ -131,11 +188,11 @@ def test_kernel_matches_twin(dtype, rtol, seed):
         outs = fn(*xs, t, dl, info)
         if cot is None:
             cot = [torch.randn(o.shape, generator=g, dtype=dtype) for o in outs]
-        loss = sum((o * c).sum() for o, c in zip(outs, cot))
+        loss = sum((o * c).sum() for o, c in zip(outs, cot) if o.requires_grad)
         grads = torch.autograd.grad(loss, xs)
         results.append((outs, grads))
     (ko, kg), (ro, rg) = results
-    names = ["color", "color_var", "depth", "depth_var", "opacity", "distortion"]
+    names = ["color", "color_var", "depth", "depth_var", "opacity", "distortion", "depth_median"]
     for name, a, b in zip(names, ko, ro):
         assert rel_err(a, b) < rtol, name
     for name, a, b in zip(["sigmas", "rgbs", "svars"], kg, rg):
@@ -160,14 +217,14 @@ def test_early_termination_ignores_later_samples():
 def test_empty_density_and_empty_batch():
     sig, rgb, sv, t, dl, info = make_batch([5, 0, 3], torch.float64, seed=4)
     sig = torch.zeros_like(sig).requires_grad_()
-    C, Vc, z, Vz, O, D = composite(sig, rgb, sv, t, dl, info)
-    assert torch.equal(D, torch.zeros(3, dtype=torch.float64))
+    C, Vc, z, Vz, O, D, zm = composite(sig, rgb, sv, t, dl, info)
+    assert torch.equal(D, torch.zeros(3, dtype=torch.float64)) and torch.equal(zm, D)
     assert torch.equal(O, torch.zeros(3, dtype=torch.float64)) and torch.equal(C, torch.zeros(3, 3, dtype=torch.float64))
     (C.sum() + O.sum()).backward()
     assert torch.isfinite(sig.grad).all() and (sig.grad[:5] > 0).all()  # adding density adds opacity
     e = torch.zeros(0, dtype=torch.float32)
     outs = composite(e, torch.zeros(0, 3), e, e, e, torch.zeros(0, 2, dtype=torch.int32))
-    assert [o.shape[0] for o in outs] == [0] * 6
+    assert [o.shape[0] for o in outs] == [0] * 7
 
 
 def test_backward_twice_accumulates_exactly_twice():
