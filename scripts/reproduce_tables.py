@@ -284,7 +284,9 @@ class Reproduction:
 _FRAMES: dict = {}
 
 
-def _localize(lc: LocalizeConfig, run: Path, name: str, mode: str) -> dict:
+def localize_once(lc: LocalizeConfig, run: Path, name: str, mode: str) -> dict:
+    """Localize the queries with the net in ``run`` into ``RUN/localize-MODE`` unless its report exists;
+    returns the report's summary."""
     lc = dataclasses.replace(lc, run=str(run), out=str(run / f"localize-{mode}"), mode=mode)
     rep = Path(lc.out) / "report.json"
     if rep.is_file():
@@ -297,7 +299,7 @@ def _localize(lc: LocalizeConfig, run: Path, name: str, mode: str) -> dict:
     return run_localize(lc, frames=_FRAMES[key])["summary"]
 
 
-def _train(tc, name: str) -> float | None:
+def train_once(tc, name: str) -> float | None:
     """Train (or resume) ``tc`` unless its run is complete; returns its seconds, None if skipped."""
     done = Path(tc.out) / "done.json"
     if done.is_file():
@@ -312,7 +314,7 @@ def _train(tc, name: str) -> float | None:
 
 def _localize_unit(lc: LocalizeConfig, run: str, mode: str, inputs: dict) -> dict:
     t0 = time.perf_counter()
-    s = _localize(lc, Path(run), "E-SCRNet", mode)
+    s = localize_once(lc, Path(run), "E-SCRNet", mode)
     return {"row": f"escrnet_{mode}", "seed": 0, "summary": s, "seconds": time.perf_counter() - t0}
 
 
@@ -324,8 +326,8 @@ def _select_unit(sc, name: str, inputs: dict) -> dict:
 
 
 def _row_unit(row: str, seed: int, tag: str, tc, lc: LocalizeConfig, mode: str, inputs: dict) -> dict:
-    secs = _train(tc, tag)
-    out = {"row": row, "seed": seed, "summary": _localize(lc, Path(tc.out), tag, mode), "seconds": secs}
+    secs = train_once(tc, tag)
+    out = {"row": row, "seed": seed, "summary": localize_once(lc, Path(tc.out), tag, mode), "seconds": secs}
     if row == "scrnet_all":
         out["n_all"] = int(load_checkpoint(tc.out)[1]["n_real"])
     return out

@@ -39,7 +39,7 @@ from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_cu
 from fastunc.select import SelectConfig, run_select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_tables import _localize, _train, aggregate  # noqa: E402  (the tables' units, shared)
+from reproduce_tables import aggregate, localize_once, train_once  # noqa: E402  (the tables' units, shared)
 
 ARMS = ("control", "views")
 #: (summary key, label, digits, better when lower)
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
                                 threads=args.threads))
     sel = read_json(selection)
     lc = LocalizeConfig(run=args.base, scene=base_tc["scene"], threads=args.threads)
-    base = _localize(lc, Path(args.base), "base", "confident")  # into BASE/localize-confident (as the tables)
+    base = localize_once(lc, Path(args.base), "base", "confident")  # into BASE/localize-confident (as the tables)
     results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
                         "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
                         "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
@@ -165,8 +165,8 @@ def main(argv=None) -> int:
         for arm in ARMS:
             tc = arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
                             out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry)
-            _train(tc, f"{arm}-s{seed}")
-            results["arms"][arm].append(_localize(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
+            train_once(tc, f"{arm}-s{seed}")
+            results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
             results["summary"] = summarize(base, results["arms"])
             atomic_write_json(out / "results.json", results)
