@@ -163,7 +163,8 @@ def plot_sparsification(path: str | Path, fractions, panels: Mapping[str, Mappin
 
 @styled
 def plot_learning_curve(path: str | Path, curves: Mapping[str, tuple[Sequence[float], Sequence[float]]], *,
-                        ylabel: str, title: str, logy: bool = False, xlabel: str = "step") -> Path:
+                        ylabel: str, title: str, logy: bool = False, xlabel: str = "step",
+                        styles: Mapping[str, dict] | None = None) -> Path:
     """Learning curves: one line per label over training steps.
 
     Args:
@@ -172,13 +173,18 @@ def plot_learning_curve(path: str | Path, curves: Mapping[str, tuple[Sequence[fl
         ylabel, title: axis label and title.
         logy: logarithmic y axis (non-positive values are not drawn).
         xlabel: x-axis label.
+        styles: label -> matplotlib line keywords (e.g. one colour per arm, one line style per seed);
+            labels not in it get the palette's next colour.
     """
     if not curves:
         raise ValueError(f"plot_learning_curve: no curves for {title!r}")
+    unknown = sorted(set(styles or {}) - set(curves))
+    if unknown:
+        raise ValueError(f"plot_learning_curve: styles for labels without a curve: {unknown}")
     fig, (ax,) = new_figure(1, size=(5.2, 3.4))
     for label, (steps, values) in curves.items():
         x, y = _check_curve(label, steps, values, "plot_learning_curve")
-        ax.plot(x, np.where(y > 0, y, np.nan) if logy else y, label=label)
+        ax.plot(x, np.where(y > 0, y, np.nan) if logy else y, label=label, **(styles or {}).get(label, {}))
     if logy:
         ax.set_yscale("log")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=title)

@@ -498,10 +498,11 @@ def read_curve(run: str | Path) -> list[dict]:
     return [pts[k] for k in sorted(pts)]
 
 
-def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str) -> list[Path]:
+def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str,
+                styles: dict[str, dict] | None = None) -> list[Path]:
     """``out``-median.png / ``out``-l1.png (+ PDFs): median translation error (cm) and scene-coordinate
     L1 (m) over steps, one line per label of ``curves`` (label -> curve points with an absolute
-    ``step``)."""
+    ``step``); ``styles``: label -> line keywords (:func:`fastunc.plots.plot_learning_curve`)."""
     from .plots import plot_learning_curve
 
     out = Path(out)
@@ -513,7 +514,8 @@ def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str) -> l
                                 ("coord_l1_m", "l1", "scene-coordinate L1 (m)")):
         paths.append(plot_learning_curve(out.with_name(f"{out.name}-{suffix}.png"),
                                          {k: ([p["step"] for p in v], [p[key] for p in v]) for k, v in curves.items()},
-                                         ylabel=ylabel, title=title, logy=True))
+                                         ylabel=ylabel, title=title, logy=True,
+                                         styles={k: v for k, v in (styles or {}).items() if k in curves}))
     return paths
 
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
 from fastunc.localize import LocalizeConfig
+from fastunc.plots import COLORS
 from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_curve
 from fastunc.select import SelectConfig, run_select
 
@@ -46,6 +47,19 @@ ARMS = ("control", "views")
 SHOWN = (("median_t_cm", "median (cm)", 2, True), ("median_r_deg", "median (°)", 2, True),
          ("acc_5cm_5deg", "% < 5 cm, 5°", 1, False), ("acc_10cm_10deg", "% < 10 cm, 10°", 1, False),
          ("mean_coord_l1_m", "coord L1 (m)", 3, True))
+
+
+ARM_COLOURS = {"control": COLORS[0], "views": COLORS[1]}  # one colour per arm
+SEED_LINES = ("-", "--", ":", "-.")  # one line style per seed
+
+
+def curve_styles(curves: dict) -> dict[str, dict]:
+    """Line keywords for labels ``"ARM, seed N"``: the arm gives the colour, the seed the line style."""
+    styles = {}
+    for label in curves:
+        arm, _, seed = label.partition(", seed ")
+        styles[label] = {"color": ARM_COLOURS.get(arm, "0.4"), "linestyle": SEED_LINES[int(seed or 0) % len(SEED_LINES)]}
+    return styles
 
 
 def _say(msg: str) -> None:
@@ -171,7 +185,7 @@ def main(argv=None) -> int:
             results["summary"] = summarize(base, results["arms"])
             atomic_write_json(out / "results.json", results)
             atomic_write_text(out / "results.md", results_markdown(results))
-    plot_curves(curves, out / "curves", f"views vs control: {Path(base_tc['scene']).name}")
+    plot_curves(curves, out / "curves", f"views vs control: {Path(base_tc['scene']).name}", styles=curve_styles(curves))
     print((out / "results.md").read_text())
     return 0
 

@@ -58,6 +58,13 @@ def test_learning_curve_and_sparsification(tmp_path):
         plot_learning_curve(tmp_path / "e.png", {}, ylabel="loss", title="empty")
     with pytest.raises(ValueError, match="'short'"):
         plot_learning_curve(tmp_path / "e.png", {"short": ([1, 2, 3], [1.0])}, ylabel="loss", title="t")
+    # styles: both lines in one given colour, none in the palette's; a style for a missing label is refused
+    both = {"a": {"color": COLORS[3]}, "b": {"color": COLORS[3], "linestyle": "--"}}
+    png = plot_learning_curve(tmp_path / "st", {"a": (steps, 1.0 / (1 + steps)), "b": (steps, 2.0 / (1 + steps))},
+                              ylabel="loss", title="styled", styles=both)
+    assert _pixels_of(png, COLORS[3]) > 150 and _pixels_of(png, COLORS[0]) == 0
+    with pytest.raises(ValueError, match="'c'"):
+        plot_learning_curve(tmp_path / "e.png", {"a": (steps, steps)}, ylabel="l", title="t", styles={"c": {}})
 
     fr = np.arange(100) / 100
     png = plot_sparsification(tmp_path / "sp.png", fr, {
