@@ -101,8 +101,8 @@ def composite(
     *,
     t_thresh: float = DEFAULT_T_THRESH,
     backend: str = "taichi",
-) -> "Composited":
-    """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity
+) -> Composited:
+    """Composite packed samples into per-ray color, color variance, depth, depth variance, opacity,
     distortion and median depth.
 
     Args:
@@ -123,7 +123,8 @@ def composite(
     Example:
         >>> info = torch.tensor([[0, 2]], dtype=torch.int32)
         >>> s = torch.tensor([1.0, 2.0]); t = torch.tensor([1.0, 1.5]); d = torch.full((2,), 0.5)
-        >>> C, Vc, z, Vz, O, D = composite(s, torch.rand(2, 3), torch.full((2,), 0.01), t, d, info)
+        >>> out = composite(s, torch.rand(2, 3), torch.full((2,), 0.01), t, d, info)
+        >>> out.depth, out.depth_median  # or unpack: C, Vc, z, Vz, O, D, z_med = out
     """
     check_backend(backend)
     _check_inputs(sigmas, rgbs, svars, t, deltas, packed_info, t_thresh)
@@ -143,7 +144,7 @@ def composite_torch(
     packed_info: torch.Tensor,  # [R, 2] int32
     *,
     t_thresh: float = DEFAULT_T_THRESH,
-) -> "Composited":
+) -> Composited:
     """Pure-PyTorch twin of :func:`composite` (same signature and outputs; autograd backward).
 
     Works on a padded ``[R, max_count]`` copy of the samples: the transmittance is an exclusive
