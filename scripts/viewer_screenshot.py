@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
 import re
 import shutil
@@ -87,7 +88,7 @@ def chromium_screenshot(url: str, out, *, size: tuple[int, int] = (1400, 860), w
         raise FileNotFoundError("no Chromium on PATH (Debian: apt-get install chromium)")
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="fastunc-chromium-") as tmp:
+    with _profile_dir() as tmp:
         proc = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp}/profile",
                                  "--remote-debugging-port=0", f"--window-size={size[0]},{size[1]}", "about:blank"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -135,6 +136,26 @@ def chromium_screenshot(url: str, out, *, size: tuple[int, int] = (1400, 860), w
                 except subprocess.TimeoutExpired:
                     proc.kill()
     return out, [u for u in urls if not LOCAL_URL.match(u)]
+
+
+@contextlib.contextmanager
+def _profile_dir():
+    """A temporary Chromium profile folder, removed afterwards even while Chromium's helper processes,
+    which outlive the browser by a moment, still write into it (retries for up to 5 s, then leaves
+    what it cannot remove rather than failing the screenshot)."""
+    tmp = tempfile.mkdtemp(prefix="fastunc-chromium-")
+    try:
+        yield tmp
+    finally:
+        for _ in range(20):
+            try:
+                shutil.rmtree(tmp)
+                break
+            except FileNotFoundError:
+                break
+            except OSError:  # "Directory not empty": a helper process wrote a file after the listing
+                time.sleep(0.25)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def canvas_stats(png, panel_px: int = 340) -> dict:
