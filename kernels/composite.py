@@ -179,13 +179,14 @@ def composite_torch(
     color_var = (w * w * sv).sum(1)
     depth = (w * tt).sum(1)
     depth_var = (w * (tt - depth[:, None]) ** 2).sum(1)
-    w_before = torch.cumsum(w, 1) - w  # W_<i
+    w_upto = torch.cumsum(w, 1)  # W_<=i
+    w_before = w_upto - w  # W_<i
     s_before = torch.cumsum(w * tt, 1) - w * tt  # S_<i
     distortion = (2.0 * w * (tt * w_before - s_before) + w * w * dl / 3.0).sum(1)
     depth_median = torch.zeros_like(opacity.detach())
     if width:  # the first used sample whose cumulative weight reaches O / 2
         with torch.no_grad():
-            reached = alive & (torch.cumsum(w, 1) >= 0.5 * opacity[:, None]) & (opacity[:, None] > 0)
+            reached = alive & (w_upto >= 0.5 * opacity[:, None]) & (opacity[:, None] > 0)
             m = reached.int().argmax(1)
             depth_median = torch.where(reached.any(1), tt.gather(1, m[:, None])[:, 0], depth_median)
     return Composited(color, color_var, depth, depth_var, opacity, distortion, depth_median)

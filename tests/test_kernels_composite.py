@@ -61,20 +61,28 @@ def test_three_samples_by_hand():
         assert torch.equal(zm, torch.tensor([1.0], dtype=torch.float64))  # w1 = 1/2 >= O/2 = 15/32
 
 
-def median_depth_loop(sigmas, t, deltas, packed_info, t_thresh=1e-4):
-    """Independent float64 reference of the median depth: per ray, the weights in a Python loop, then
-    the first sample whose cumulative weight reaches half the opacity; also returns, per ray, how far
-    that cumulative weight is from O/2 at the nearest sample (ties closer than float32 can tell)."""
-    out, margin = [], []
+def ray_weights_loop(sigmas, t, deltas, packed_info, t_thresh=1e-4):
+    """Independent float64 reference of the weights: per ray, in a plain Python loop over the samples
+    the ray uses (it stops at the first one with T < t_thresh), yields ``(w, t, delta)`` lists."""
     for start, count in packed_info.tolist():
-        T, w, ts = 1.0, [], []
+        T, w, ts, ds = 1.0, [], [], []
         for i in range(start, start + count):
             if T < t_thresh:
                 break
             a = 1.0 - math.exp(-float(sigmas[i]) * float(deltas[i]))
             w.append(T * a)
             ts.append(float(t[i]))
+            ds.append(float(deltas[i]))
             T *= 1.0 - a
+        yield w, ts, ds
+
+
+def median_depth_loop(sigmas, t, deltas, packed_info, t_thresh=1e-4):
+    """Independent float64 reference of the median depth: per ray, the weights of :func:`ray_weights_loop`,
+    then the first sample whose cumulative weight reaches half the opacity; also returns, per ray, how far
+    that cumulative weight is from O/2 at the nearest sample (ties closer than float32 can tell)."""
+    out, margin = [], []
+    for w, ts, _ in ray_weights_loop(sigmas, t, deltas, packed_info, t_thresh):
         o = sum(w)
         cum = [sum(w[: k + 1]) for k in range(len(w))]
         pick = next((ts[k] for k in range(len(w)) if o > 0 and cum[k] >= 0.5 * o), 0.0)
@@ -118,19 +126,10 @@ def test_median_depth_picks_a_surface_where_the_mean_averages_two():
 
 
 def distortion_pairwise(sigmas, t, deltas, packed_info, t_thresh=1e-4):
-    """Independent float64 reference: the Mip-NeRF 360 double sum, ray by ray in plain Python
-    loops over the samples the ray uses (stops at the first one with T < t_thresh)."""
+    """Independent float64 reference: the Mip-NeRF 360 double sum over the weights of
+    :func:`ray_weights_loop`, ray by ray."""
     out = []
-    for start, count in packed_info.tolist():
-        T, w, ts, ds = 1.0, [], [], []
-        for i in range(start, start + count):
-            if T < t_thresh:
-                break
-            a = 1.0 - math.exp(-float(sigmas[i]) * float(deltas[i]))
-            w.append(T * a)
-            ts.append(float(t[i]))
-            ds.append(float(deltas[i]))
-            T *= 1.0 - a
+    for w, ts, ds in ray_weights_loop(sigmas, t, deltas, packed_info, t_thresh):
         d = sum(wi * wj * abs(ti - tj) for wi, ti in zip(w, ts) for wj, tj in zip(w, ts))
         out.append(d + sum(wi * wi * di for wi, di in zip(w, ds)) / 3.0)
     return torch.tensor(out, dtype=torch.float64)
