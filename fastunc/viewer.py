@@ -12,6 +12,9 @@ training cameras' mean up drawn up):
 
 * ``/cloud``: the fitted scene as points from the rendered depth of the training views, coloured by
   rendered RGB, or by colour σ / depth σ (inferno, 1–99 % range of the points; GUI "colour by");
+  points higher than the GUI's "cut above" height (metres along up, :func:`cut_height`: by default
+  just above the highest training camera) are hidden, so the initial view from above looks into a
+  room instead of onto its ceiling (a dollhouse cut-away; slide it to the top to see everything);
 * ``/train/*``: the training cameras (grey frustums);
 * ``/candidates/*``: the candidate views by selection status (:data:`STATUS_COLORS`; pruned views
   one colour per reason, :data:`REASON_COLORS`);
@@ -37,8 +40,8 @@ import numpy as np
 
 from .scene_view import CloudConfig, RunContents, TrainingViews, add_cloud_args, cloud_config, load_run_contents
 
-__all__ = ["STATUS_COLORS", "REASON_COLORS", "COLOR_MODES", "point_colors", "camera_panel", "error_color",
-           "build_scene", "start_viewer", "view_hint", "register_cli"]
+__all__ = ["STATUS_COLORS", "REASON_COLORS", "COLOR_MODES", "point_colors", "point_heights", "cut_height",
+           "camera_panel", "error_color", "build_scene", "start_viewer", "view_hint", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +155,27 @@ def camera_panel(contents: RunContents, kind: str, i: int, net: str | None = Non
     raise ValueError(f"camera kind must be train, candidate or query, got {kind!r}")
 
 
+def point_heights(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Heights ``[N]`` (m) of ``points`` [N, 3] along the unit world ``up`` [3]."""
+    return np.asarray(points, np.float64) @ (np.asarray(up, np.float64) / np.linalg.norm(up))
+
+
+def cut_height(contents: RunContents) -> tuple[float, float, float]:
+    """The "cut above" slider's ``(low, high, default)`` in metres along ``contents.up``.
+
+    ``low``/``high`` span the cloud's heights; the default is the highest training camera plus 10 %
+    of that span (a ceiling sits above every hand-held or robot camera), clamped to ``high``.
+    """
+    h = point_heights(contents.train.points, contents.up) if len(contents.train.points) else np.zeros(1)
+    lo, hi = float(h.min()), float(h.max())
+    if len(contents.train.c2w):
+        cams = point_heights(np.asarray(contents.train.c2w)[:, :3, 3], contents.up)
+        default = min(hi, float(cams.max()) + 0.1 * (hi - lo))
+    else:
+        default = hi
+    return lo, hi, max(lo, default)
+
+
 def _initial_camera(contents: RunContents) -> tuple[np.ndarray, np.ndarray]:
     """A view from above and behind the training cameras: ``(position, look_at)``."""
     lo, hi = contents.aabb[:3], contents.aabb[3:]
@@ -182,17 +206,28 @@ def build_scene(server, contents: RunContents) -> dict:
         mode = gui.add_dropdown("colour by", COLOR_MODES, initial_value="RGB")
         step = float(f"{0.0005 * diag:.1g}")
         size = gui.add_slider("point size", step, 40 * step, step, 8 * step)
+        c_lo, c_hi, c_default = cut_height(contents)
+        c_step = float(f"{max(c_hi - c_lo, 1e-3) / 100:.1g}")
+        cut = gui.add_slider("cut above (m)", c_lo, c_hi + c_step, c_step, c_default)
         legend = gui.add_markdown("")
-    colors, text = point_colors(contents.train, "RGB")
-    legend.content = f"{len(contents.train.points)} points · {text}"
-    h["cloud"] = sc.add_point_cloud("/cloud", contents.train.points, colors, point_size=size.value,
-                                    point_shape="rounded")
+    heights = point_heights(contents.train.points, contents.up)
+    h["cut"] = cut
 
-    @mode.on_update
-    def _(_event) -> None:
+    def cloud_data() -> tuple[np.ndarray, np.ndarray]:
+        keep = heights <= cut.value
         cols, txt = point_colors(contents.train, mode.value)
-        h["cloud"].colors = cols
-        legend.content = f"{len(contents.train.points)} points · {txt}"
+        legend.content = f"{int(keep.sum())} of {len(keep)} points shown (cut above {cut.value:.2f} m) · {txt}"
+        return contents.train.points[keep], cols[keep]
+
+    pts, colors = cloud_data()
+    h["cloud"] = sc.add_point_cloud("/cloud", pts, colors, point_size=size.value, point_shape="rounded")
+
+    def recolour(_event) -> None:
+        pts, cols = cloud_data()
+        h["cloud"].points, h["cloud"].colors = pts, cols
+
+    mode.on_update(recolour)
+    cut.on_update(recolour)
 
     @size.on_update
     def _(_event) -> None:

@@ -176,8 +176,32 @@ def test_build_scene_objects_and_layers(run):
         h["layers"]["queries"](False)
         assert not any(f.visible for f in h["queries_gt"])
         h["show"]("candidate", i)  # what a click does; must not raise
+        # the cut-away: by default points above the highest camera (+10 % of the height span) are hidden
+        heights = viewer.point_heights(contents.train.points, contents.up)
+        lo, hi, default = viewer.cut_height(contents)
+        cams = viewer.point_heights(contents.train.c2w[:, :3, 3], contents.up)
+        assert lo == pytest.approx(heights.min()) and hi == pytest.approx(heights.max())
+        assert default == pytest.approx(min(hi, cams.max() + 0.1 * (hi - lo))) and default >= cams.max() - 1e-9
+        assert len(h["cloud"].points) == int((heights <= h["cut"].value).sum())
+        assert h["cloud"].points[:, 0].size == len(h["cloud"].colors)
+        mid = float(np.median(heights))
+        h["cut"].value = mid  # as a user sliding it: the cloud is rebuilt
+        _wait_for(lambda: len(h["cloud"].points) == int((heights <= mid).sum()))
+        # viser keeps the points in float16: compare at that precision
+        tol = 4 * float(np.finfo(np.float16).eps) * float(np.abs(contents.train.points).max())
+        assert (viewer.point_heights(h["cloud"].points, contents.up) <= mid + tol).all()
+        h["cut"].value = h["cut"].max
+        _wait_for(lambda: len(h["cloud"].points) == len(heights))
     finally:
         server.stop()
+
+
+def _wait_for(cond, seconds: float = 10.0) -> None:
+    """GUI callbacks run in viser's thread pool: wait until ``cond()`` holds (or fail)."""
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < seconds, "the GUI callback did not update the scene"
+        time.sleep(0.02)
 
 
 def _free_port() -> int:
