@@ -5,8 +5,8 @@
 Serves RUN with :func:`fastunc.viewer.start_viewer` (optionally showing one camera's panel, as a
 click would), loads the page in headless Chromium (Debian package ``chromium``, driven over the
 DevTools protocol) with every host but 127.0.0.1 unresolvable, waits until the viewer's GUI has
-arrived, writes the screenshot, and fails if the 3-D canvas is blank or the page asked for anything
-off this machine (the page's own network events).
+arrived and the canvas has settled, writes the screenshot, and fails if the 3-D canvas is blank or
+the page asked for anything off this machine (the page's own network events).
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 #: A canvas with less of its area off the background colour counts as blank (an empty viewer page
 #: with only the software-rendering notice measured 0.006; the tiny test run's scene 0.15).
 BLANK_FOREGROUND = 0.03
+#: Seconds between the screenshots that must agree, and by how much (foreground fraction) they may differ.
+SETTLE_S, SETTLED_DELTA = 2.0, 0.01
 LOCAL_URL = re.compile(r"^(https?|wss?)://(127\.0\.0\.1|localhost)(:\d+)?(/|$)|^(data|blob|chrome|about):")
 
 
@@ -77,7 +79,9 @@ def chromium_screenshot(url: str, out, *, size: tuple[int, int] = (1400, 860), w
                         settle_s: float = 4.0, timeout_s: float = 180.0,
                         chromium: str | None = None) -> tuple[Path, list[str]]:
     """Load ``url`` in a fresh headless Chromium profile, wait until the page shows ``wait_text`` (the
-    viewer's GUI has arrived) plus ``settle_s`` seconds of real time, and screenshot it.
+    viewer's GUI has arrived) plus ``settle_s`` seconds of real time, then screenshot it until the 3-D
+    canvas is not blank and two shots :data:`SETTLE_S` apart agree (a 200k-point cloud takes ~20 s to
+    appear in software GL), or until ``timeout_s`` after loading; the last shot is written.
 
     Returns:
         ``(png path, URLs the page requested that are not on 127.0.0.1)`` (from the page's own
@@ -119,8 +123,18 @@ def chromium_screenshot(url: str, out, *, size: tuple[int, int] = (1400, 860), w
                     raise TimeoutError(f"{url}: the page never showed {wait_text!r} in {timeout_s:.0f} s")
                 time.sleep(0.5)
             time.sleep(settle_s)
-            png = cdp.call("Page.captureScreenshot", format="png")["data"]
-            out.write_bytes(base64.b64decode(png))
+            # a big cloud streams in and fades in over seconds (software GL): shoot until the canvas
+            # shows something and two shots SETTLE_S apart agree, or the deadline passes
+            last = None
+            while True:
+                png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
+                frac = canvas_stats(png)["foreground_fraction"]
+                settled = last is not None and frac > BLANK_FOREGROUND and abs(frac - last) < SETTLED_DELTA
+                if settled or time.monotonic() > deadline:
+                    break
+                last = frac
+                time.sleep(SETTLE_S)
+            out.write_bytes(png)
             urls = sorted({e["params"]["request"]["url"] for e in cdp.events
                            if e.get("method") == "Network.requestWillBeSent"})
             try:
@@ -159,7 +173,7 @@ def _profile_dir():
 
 
 def canvas_stats(png, panel_px: int = 340) -> dict:
-    """How much the 3-D canvas shows: the screenshot left of the GUI panel (``panel_px`` wide, at the
+    """How much the 3-D canvas shows: the screenshot (a PNG path or its bytes) left of the GUI panel (``panel_px`` wide, at the
     right), its share of pixels away from the background colour and its number of distinct colours."""
     import imageio.v3 as iio
 
