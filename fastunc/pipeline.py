@@ -21,7 +21,7 @@ Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exi
 written atomically after all of the stage's outputs (which are themselves written atomically by the
 stage modules), so an interrupted stage never looks complete.  On a re-run a complete stage is
 skipped unless (a) its settings changed (the marker records them: the stage's config section and the
-top-level values it uses), (b) a stage it depends on ran in this invocation, or (c) ``redo`` names
+top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it depends on ran in this invocation, or (c) ``redo`` names
 it; then its outputs are removed and it runs again.  An interrupted stage (``stages/<stage>.started.json``
 without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
 from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
@@ -218,12 +218,19 @@ def stage_configs(cfg: PipelineConfig) -> dict:
             "control": control, "localize": loc}
 
 
+#: Stage-table fields that change only how fast a stage runs, not what it computes: left out of the
+#: settings a marker records, so a run resumed with another thread count skips its finished stages.
+SPEED_ONLY = ("threads",)
+
+
 def _settings(cfg: PipelineConfig, stage: str) -> dict:
     """What a stage's result depends on (recorded in its marker; a change re-runs the stage)."""
     top = {k: getattr(cfg, k) for k in _USES[stage]}
     if "scene" in top:
         top["scene"] = str(Path(cfg.scene).resolve())
-    return json.loads(json.dumps({**top, **{s: getattr(cfg, s) for s in _SECTIONS_USED.get(stage, (stage,))}}))
+    tables = {s: {k: v for k, v in getattr(cfg, s).items() if k not in SPEED_ONLY}
+              for s in _SECTIONS_USED.get(stage, (stage,))}
+    return json.loads(json.dumps({**top, **tables}))
 
 
 # ----------------------------------------------------------------------------------------------

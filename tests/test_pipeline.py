@@ -105,6 +105,10 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)
     assert [s for s, st in _status(report).items() if st == "ran"] == ["localize"]
+    # other thread counts change only the speed: nothing re-runs
+    threads2 = {s: {"threads": 2} for s in ("scr", "select", "finetune")}
+    report = run_pipeline(_cfg(scene, out, localize={"iterations": 100, "threads": 2}, **threads2), progress=lines.append)
+    assert [s for s, st in _status(report).items() if st == "ran"] == []
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), redo=("select",), progress=lines.append)
     assert [s for s, st in _status(report).items() if st == "ran"] == ["select", "finetune", "localize"]
     assert fit_ckpt.stat().st_mtime_ns == stamps[fit_ckpt]
