@@ -21,9 +21,9 @@ Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exi
 written atomically after all of the stage's outputs (which are themselves written atomically by the
 stage modules), so an interrupted stage never looks complete.  On a re-run a complete stage is
 skipped unless (a) its settings changed (the marker records them: the stage's config section and the
-top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it depends on ran in this invocation, or (c) ``redo`` names
-it; then its outputs are removed and it runs again.  An interrupted stage (``stages/<stage>.started.json``
-without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
+top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it
+depends on ran in this invocation, or (c) ``redo`` names it; then its outputs are removed and it
+runs again.  An interrupted stage (``stages/<stage>.started.json`` without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
 from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
 render ← fit, candidates; select ← render, scr; finetune ← scr, select; control ← scr;
 localize ← scr, finetune, control.

@@ -213,9 +213,13 @@ def build_scene(server, contents: RunContents) -> dict:
     heights = point_heights(contents.train.points, contents.up)
     h["cut"] = cut
 
+    colour_cache: dict[str, tuple[np.ndarray, str]] = {}  # per mode: sliding the cut must not recolour
+
     def cloud_data() -> tuple[np.ndarray, np.ndarray]:
         keep = heights <= cut.value
-        cols, txt = point_colors(contents.train, mode.value)
+        if mode.value not in colour_cache:
+            colour_cache[mode.value] = point_colors(contents.train, mode.value)
+        cols, txt = colour_cache[mode.value]
         legend.content = f"{int(keep.sum())} of {len(keep)} points shown (cut above {cut.value:.2f} m) · {txt}"
         return contents.train.points[keep], cols[keep]
 

@@ -173,8 +173,9 @@ def _profile_dir():
 
 
 def canvas_stats(png, panel_px: int = 340) -> dict:
-    """How much the 3-D canvas shows: the screenshot (a PNG path or its bytes) left of the GUI panel (``panel_px`` wide, at the
-    right), its share of pixels away from the background colour and its number of distinct colours."""
+    """How much the 3-D canvas shows: the screenshot (a PNG path or its bytes) left of the GUI panel
+    (``panel_px`` wide, at the right), its share of pixels away from the background colour and its
+    number of distinct colours."""
     import imageio.v3 as iio
 
     img = iio.imread(png)[..., :3]
