@@ -2,7 +2,7 @@
 
 ``fastunc bench-kernels [--quick] [--json PATH]`` and ``scripts/bench_kernels.py`` call
 :func:`run_kernel_bench`. Throughput is in samples per second (sps), best of a few repeats,
-on the threads :func:`fastunc.kernels.runtime.num_threads` allows.
+on the threads :func:`fastunc.threads.num_threads` allows.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import torch
 
 from .io import atomic_write_json
 from .kernels import HashGridConfig, OccupancyGrid, composite, composite_torch, hash_encode, hash_encode_torch
-from .kernels.runtime import init_taichi, num_threads
+from .kernels.runtime import init_taichi
+from .threads import num_threads
 
 
 @dataclass

@@ -50,6 +50,7 @@ from .plots import plot_cdf, plot_trajectory
 from .poses import write_poses
 from .progress import progress_bar
 from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
+from .threads import torch_threads
 
 __all__ = [
     "LocalizeConfig",
@@ -92,7 +93,7 @@ class LocalizeConfig:
     confidence: float = 0.999  # RANSAC early-stop confidence
     min_inliers: int = 10  # fewer inliers: the frame counts as not localized
     seed: int = 0  # OpenCV RNG seed (set before each query)
-    threads: int = 2
+    threads: int = 0  # torch CPU threads (0 = FASTUNC_THREADS or the available cores)
     plots: bool = True
 
     def __post_init__(self):
@@ -368,7 +369,7 @@ def run_localize(cfg: LocalizeConfig, *, frames=None) -> dict:
         the report dict (also written as ``report.json``); ``report["curves"]`` is left out of the file
         and holds the error arrays ``(t_err_m, r_err_deg)`` for plots.
     """
-    torch.set_num_threads(cfg.threads)
+    torch_threads(cfg.threads)
     net, ckpt = load_checkpoint(cfg.run)
     if cfg.mode != "all" and not net.evidential:
         raise ValueError(f"{cfg.run}: mode {cfg.mode!r} needs the evidential head; this is an L1 SCRNet (use --mode all)")
@@ -474,7 +475,7 @@ def register_cli(subparsers) -> None:
                    help="RANSAC-Kabsch inlier threshold (m) with --rgbd (default %(default)s)")
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 0: FASTUNC_THREADS or the cores)")
     p.add_argument("--out", help="output folder (default SCR_RUN/localize-SPLIT-MODE, + -rgbd with --rgbd)")
     p.add_argument("--no-plots", action="store_true")
     p.set_defaults(func=_localize_cmd)

@@ -41,6 +41,7 @@ from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_wr
 from .progress import progress_bar
 from .scene import downscale_frame, load_scene, load_spaced, scene_bounds
 from .scr_net import NetConfig, SCRNet
+from .threads import torch_threads
 
 __all__ = [
     "TrainConfig",
@@ -112,7 +113,7 @@ class TrainConfig:
     init: str = ""  # checkpoint to finetune from ("" = train from scratch)
     resume: bool = False  # continue RUN/checkpoint.pt
     seed: int = 0  # seeds augmentation, batch order and the net's initialisation
-    threads: int = 2  # torch CPU threads
+    threads: int = 0  # torch CPU threads (0 = FASTUNC_THREADS or the available cores)
     ckpt_every: int = 500  # checkpoint every N steps (and at the end)
     log_every: int = 50  # history line every N steps
 
@@ -123,10 +124,10 @@ class TrainConfig:
             raise ValueError(f"view_geometry: expected 'tsdf' or 'render', got {self.view_geometry!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision: expected 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-        for name in ("every", "steps", "batch_size", "threads", "ckpt_every", "log_every", "eval_frames"):
+        for name in ("every", "steps", "batch_size", "ckpt_every", "log_every", "eval_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("downscale", "eval_every"):
+        for name in ("downscale", "eval_every", "threads"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         for name in ("real_fraction", "l1_warmup"):
@@ -150,7 +151,7 @@ class PredictConfig:
     every: int = 1  # every K-th frame
     downscale: int = 0  # 0 = the checkpoint's training downscale
     previews: bool = True  # write inferno PNG previews of the uncertainties
-    threads: int = 2
+    threads: int = 0  # torch CPU threads (0 = FASTUNC_THREADS or the available cores)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -574,7 +575,7 @@ def run_train(cfg: TrainConfig) -> Path:
     checkpointed every ``cfg.ckpt_every`` steps and at the end.
     """
     t0 = time.perf_counter()
-    torch.set_num_threads(cfg.threads)
+    torch_threads(cfg.threads)
     run = Path(cfg.out)
     ckpt_file = run / "checkpoint.pt"
     resume_ckpt = None
@@ -745,7 +746,7 @@ def uncertainty_preview(unc_hw3: np.ndarray, lo: float, hi: float, scale: int = 
 
 def run_predict(cfg: PredictConfig) -> Path:
     """Write ``<name>.scr.npz`` per frame (coords, epistemic, aleatoric, pixels) and inferno previews."""
-    torch.set_num_threads(cfg.threads)
+    torch_threads(cfg.threads)
     net, ckpt = load_checkpoint(cfg.run)
     tc = ckpt["train_config"]
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale or int(tc["downscale"]))
@@ -817,7 +818,7 @@ def register_cli(subparsers) -> None:
     t.add_argument("--init", metavar="CKPT", help="finetune from this run/checkpoint")
     t.add_argument("--resume", action="store_true", help="continue RUN/checkpoint.pt")
     t.add_argument("--seed", type=int, default=d.seed)
-    t.add_argument("--threads", type=int, default=d.threads)
+    t.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 0: FASTUNC_THREADS or the cores)")
     t.add_argument("--aug-rotation", type=float, default=d.aug_rotation_deg, dest="aug_rotation_deg",
                    help="max in-plane rotation, degrees (default %(default)s)")
     t.add_argument("--aug-scale", type=float, default=d.aug_scale,
@@ -848,5 +849,5 @@ def register_cli(subparsers) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--every", type=int, default=1)
     p.add_argument("--out", help="output folder (default RUN/predict-SPLIT)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = FASTUNC_THREADS or the cores)")
     p.set_defaults(func=_predict_cmd)

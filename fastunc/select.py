@@ -82,6 +82,7 @@ from .io import atomic_write_json, atomic_write_png, atomic_write_text, read_jso
 from .scr_train import (STRIDE, TrainConfig, load_checkpoint, load_render_views, predict_frame,
                         uncertainty_preview)
 from .scene import load_scene
+from .threads import torch_threads
 from .viz import colorize, hstack_panels
 
 __all__ = ["SelectConfig", "POLICIES", "PRUNE_REASONS", "prune_reasons", "reliable_cells", "view_score",
@@ -115,7 +116,7 @@ class SelectConfig:
     out: str = ""  # selection JSON ("" = RENDER_DIR/selection-<policy>.json); .csv and .png beside it
     previews: bool = True  # write the figure of the selected views
     max_preview_views: int = 8  # views in the figure (the first in rank order)
-    threads: int = 2  # torch CPU threads
+    threads: int = 0  # torch CPU threads (0 = FASTUNC_THREADS or the available cores)
 
     def __post_init__(self):
         if self.policy not in POLICIES:
@@ -236,7 +237,7 @@ def run_select(cfg: SelectConfig) -> dict:
     rows = summary.get("views")
     if not isinstance(rows, list) or not rows:
         raise ValueError(f"{root / 'summary.json'}: no views (not a `fastunc render` summary?)")
-    torch.set_num_threads(cfg.threads)
+    torch_threads(cfg.threads)
     net, ckpt = load_checkpoint(cfg.scr_run)
     if not net.evidential:
         raise ValueError(f"{cfg.scr_run}: selection needs the evidential head's epistemic uncertainty; "

@@ -204,7 +204,7 @@ def start_ray(address: str | None = None, cpus: int | None = None, progress: Cal
     ``ray.cluster_resources()``."""
     import ray
 
-    from .kernels.runtime import available_cores
+    from .threads import available_cores
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     kw = dict(include_dashboard=False, log_to_driver=True, logging_level=logging.WARNING)
@@ -308,14 +308,14 @@ def demo_scene_unit(run: str, progress, inputs: dict) -> dict:
 
 
 def _stage_cpus(stage: str, configs: dict) -> int:
-    from .kernels.runtime import num_threads
+    from .threads import num_threads, resolve_threads
 
     c = configs[stage]
     if stage in ("fit", "candidates", "render"):  # Taichi kernels: all the threads it is allowed
         return num_threads()
     if stage == "localize":
-        return max(int(lc.threads) for lc in c.values())
-    return int(c.threads) if c is not None else 1  # control off: a marker only
+        return max(resolve_threads(lc.threads) for lc in c.values())
+    return resolve_threads(c.threads) if c is not None else 1  # control off: a marker only
 
 
 def pipeline_units(cfg, *, prefix: str = "", after: tuple[str, ...] = (), redo: tuple[str, ...] = (),

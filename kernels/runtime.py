@@ -2,7 +2,8 @@
 
 Environment:
     FASTUNC_TI_ARCH     ``cpu`` (default) or ``cuda`` / ``vulkan``: the Taichi arch.
-    FASTUNC_THREADS     CPU threads for Taichi and torch (default: the cores this process may use).
+    FASTUNC_THREADS     CPU threads for Taichi and torch (default: the cores this process may use;
+                        :mod:`fastunc.threads`).
 """
 
 from __future__ import annotations
@@ -12,31 +13,11 @@ import os
 
 import torch
 
+from ..threads import num_threads
+
 log = logging.getLogger(__name__)
 
 _STATE: dict = {"ready": False, "arch": None}
-
-
-def available_cores() -> int:
-    """Cores this process may run on (affinity-aware), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
-
-
-def num_threads() -> int:
-    """Thread cap used for Taichi and torch: ``$FASTUNC_THREADS`` or the available cores."""
-    env = os.environ.get("FASTUNC_THREADS")
-    if env:
-        try:
-            n = int(env)
-        except ValueError as e:
-            raise ValueError(f"FASTUNC_THREADS must be an integer, got {env!r}") from e
-        if n < 1:
-            raise ValueError(f"FASTUNC_THREADS must be >= 1, got {n}")
-        return n
-    return available_cores()
 
 
 def init_taichi(arch: str | None = None) -> str:

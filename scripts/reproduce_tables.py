@@ -51,6 +51,7 @@ from fastunc.scr_train import load_checkpoint, run_train
 from fastunc.select import run_select
 from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, engine_options, pipeline_units,
                            run_units)
+from fastunc.threads import resolve_threads
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
 #: pipeline fits the issue's 60 minutes on two cores: fit 1500 steps (~8 min), 200 candidates
@@ -209,7 +210,7 @@ class Reproduction:
         t_mem = MEMORY_GB["finetune"]
         for mode in ("all", "uncertain"):  # Table V: the base E-SCRNet with all / the uncertain correspondences
             units.append(Unit(f"localize E-SCRNet {mode}", _localize_unit, (lc, str(self.base / "scr"), mode),
-                              deps=("scr",), cpus=lc.threads, memory_gb=MEMORY_GB["localize"]))
+                              deps=("scr",), cpus=resolve_threads(lc.threads), memory_gb=MEMORY_GB["localize"]))
         rows = self.out / "rows"
         names = {u.name for u in units}
         # Tables III / IV: the other finetuning rows, seed 0 first (all rows), then the further seeds
@@ -227,20 +228,20 @@ class Reproduction:
                     if sel not in names:  # one selection per policy (per seed for random): the first row makes it
                         sc = dataclasses.replace(sel_cfg, policy=policy, seed=seed, out=str(sel_file), previews=True,
                                                  **({} if pruned else _NO_PRUNE_SELECT))
-                        units.append(Unit(sel, _select_unit, (sc, name), deps=("render", "scr"), cpus=sc.threads,
+                        units.append(Unit(sel, _select_unit, (sc, name), deps=("render", "scr"), cpus=resolve_threads(sc.threads),
                                           memory_gb=MEMORY_GB["select"]))
                         names.add(sel)
                     extra, deps = [str(sel_file)], deps + [sel]
                 tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
                                          **({} if pruned else _NO_PRUNE_TRAIN))
                 units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
-                                  deps=tuple(deps), cpus=tc.threads, memory_gb=t_mem))
+                                  deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem))
             if seed == 0:
                 # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
                 for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
                     tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
                     units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
-                                      cpus=tc.threads, memory_gb=t_mem))
+                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem))
         return units
 
     def on_done(self, unit: Unit, result, info: dict) -> None:

@@ -143,10 +143,10 @@ def main(argv=None) -> int:
     ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
     ap.add_argument("--view-geometry", choices=("tsdf", "render"), default="",
                     help="scene coordinates of the views arm's rendered views (default: the base's setting, tsdf)")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
     args = ap.parse_args(argv)
-    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 1:
-        ap.error("--seeds, --steps, -k and --threads must be >= 1")
+    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0:
+        ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0")
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
         if not path.exists():
             ap.error(f"{flag} {path}: not found")
