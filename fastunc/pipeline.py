@@ -42,10 +42,14 @@ thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
 absent) with :data:`DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its plateau
-(3000 steps, L1 warm-up) and both finetuning arms of 1000 steps — 18 min 54 s on a quiet 2-core AVX2
-(Zen 1) host (fit 181 s, E-SCRNet 534 s, finetune 194 s, control 181 s; docs/BENCHMARKS.md), over the
-earlier 10-minute budget, which the under-trained 1500-step base met but which made the
-views-vs-control comparison noise.
+(4000 steps of 4 images, L1 warm-up) and both finetuning arms of 700 steps — 11.4 min on a quiet
+2-core AVX2 (Zen 3) host with the ``local`` engine (fit 260 s beside E-SCRNet 495 s, then finetune
+136 s beside control 108 s), 12.0 min serially; the 10-minute target is missed (docs/BENCHMARKS.md).
+
+The CLI runs the stages with the ``local`` engine of :func:`fastunc.sweep.run_units` (``--engine
+local``, the default): stages whose dependencies are done run side by side in child processes, each
+on its share of the cores; ``--engine serial`` (and :func:`run_pipeline`'s default) runs them one
+after another in this process. Both follow the same resume rules.
 """
 
 from __future__ import annotations
@@ -401,7 +405,7 @@ def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, r
 
 
 def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = _say,
-                 ran_before: tuple[str, ...] = ()) -> dict:
+                 ran_before: tuple[str, ...] = (), engine: str = "serial") -> dict:
     """Run (or resume) every stage, then write the report; returns the report dict.
 
     Args:
@@ -409,10 +413,25 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
         redo: stages to run again even if complete (their dependents follow).
         progress: called with one line per stage event (default: ``[pipeline] ...`` on stderr).
         ran_before: steps run just before (``"scene"``: the demo's scene generation), for the report.
+        engine: ``"serial"`` (in this process, in :data:`STAGES` order) or ``"local"`` (independent
+            stages side by side in child processes, each on its share of the cores:
+            :func:`fastunc.sweep.run_units`; ``progress`` must then be picklable, e.g. a module-level
+            function). The same stages run either way, under the same rules.
 
     Returns:
         the report (as ``RUN/report.json``); ``report["stages"]`` says which stages ran or were skipped.
     """
+    if engine == "local":
+        from .sweep import Unit, pipeline_units, run_units
+
+        t_all = time.perf_counter()
+        before = [Unit(name, _ran_before_unit, (name,)) for name in ran_before]
+        units = before + pipeline_units(cfg, after=tuple(ran_before), redo=redo, progress=progress)
+        report = run_units(units, engine="local")["report"]
+        progress(f"report: {Path(cfg.out) / 'report.md'} ({time.perf_counter() - t_all:.0f} s wall, stages side by side)")
+        return report
+    if engine != "serial":
+        raise ValueError(f"engine: expected 'serial' or 'local', got {engine!r}")
     run = prepare_run(cfg, redo)
     configs = stage_configs(cfg)
     t_all = time.perf_counter()
@@ -423,6 +442,11 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     report = write_report(cfg, ran, time.perf_counter() - t_all)
     progress(f"report: {run / 'report.md'}")
     return report
+
+
+def _ran_before_unit(name: str, inputs: dict) -> dict:
+    """A unit standing for a step that already ran (the demo's scene), so the report lists it."""
+    return {"stage": name, "ran": True}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -590,23 +614,26 @@ def _report_md(r: dict) -> str:
 # ----------------------------------------------------------------------------------------------
 # demo
 
-#: ``fastunc demo``: settings over the pipeline defaults, sized for ≤ 10 minutes on two cores.
+#: ``fastunc demo``: settings over the pipeline defaults, sized for about 10 minutes on two cores (measured:
+#: 11.4 min on 2 Zen 3 cores with the local engine; docs/BENCHMARKS.md).
 DEMO_SETTINGS: dict = {
     "every": 4,  # 30 of the 120 training frames
     "k": 16,
     "fit": {"iters": 1000},
     "candidates": {"n": 48},
     "render": {},
-    # L1 warm-up, then NIG: the base reaches its plateau (test-split median 6.6 -> 6.4 cm over the last 500 steps)
-    "scr": {"steps": 3000, "ckpt_every": 500},
-    "finetune": {"lr": 5e-4, "steps": 1000},  # views and control: same steps, schedule and seed
+    # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the
+    # control's steps move its median by +0.03 / -0.06 / -0.13 cm over 3 seeds; 3000 or 3500 steps:
+    # -0.1 to -0.5 cm) in the 10-minute budget; docs/RESULTS.md, "the demo in ten minutes"
+    "scr": {"steps": 4000, "batch_size": 4, "ckpt_every": 500},
+    "finetune": {"lr": 5e-4, "steps": 700},  # views and control: same steps, schedule and seed
     "select": {},
     "localize": {},
 }
 
 
 def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[str, ...] = (),
-             progress: Callable[[str], None] = _say) -> dict:
+             progress: Callable[[str], None] = _say, engine: str = "serial") -> dict:
     """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent."""
     config = dict(config or {})
     bad = sorted({"scene", "out"} & set(config))
@@ -617,7 +644,7 @@ def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[
     cfg = PipelineConfig(scene=str(scene), out=str(run)).merged(DEMO_SETTINGS).merged(config)
     cfg.validate()  # bad settings fail before minutes of work
     ran = ("scene",) if ensure_demo_scene(run, progress) else ()
-    return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran)
+    return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran, engine=engine)
 
 
 def ensure_demo_scene(run, progress: Callable[[str], None] = _say) -> bool:
@@ -658,7 +685,7 @@ def _pipeline_cli(args) -> int:
         cfg.scene = args.scene
     if args.out is not None:
         cfg.out = args.out
-    report = run_pipeline(cfg, redo=tuple(args.redo or ()))
+    report = run_pipeline(cfg, redo=tuple(args.redo or ()), engine=args.engine)
     print(result_table(report))
     print(f"report: {Path(cfg.out) / 'report.md'}")
     print(view_hint(cfg.out))
@@ -669,7 +696,7 @@ def _demo_cli(args) -> int:
     t0 = time.perf_counter()
     config = _file_config(args.config)
     PipelineConfig.from_dict(config, where=args.config or "config")  # unknown keys fail here
-    report = run_demo(args.out, config={**config, **_flags(args)}, redo=tuple(args.redo or ()))
+    report = run_demo(args.out, config={**config, **_flags(args)}, redo=tuple(args.redo or ()), engine=args.engine)
     print(result_table(report))
     print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
           f"report: {Path(args.out) / 'report.md'}")
@@ -684,6 +711,10 @@ def _common(p) -> None:
     p.add_argument("--config", help="JSON or TOML file: top-level options and one table per stage")
     p.add_argument("--redo", action="append", choices=list(STAGES), metavar="STAGE",
                    help=f"run this stage again even if complete (repeatable; one of {', '.join(STAGES)})")
+    p.add_argument("--engine", choices=("local", "serial"), default="local",
+                   help="local (default): independent stages side by side, each in its own process on its share "
+                   "of the cores (the fit beside the base E-SCRNet, the finetuning beside its control); serial: "
+                   "one after another in this process")
 
 
 def register_cli(sub) -> None:
@@ -696,7 +727,7 @@ def register_cli(sub) -> None:
     _common(p)
     p.set_defaults(func=_pipeline_cli)
 
-    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 20 minutes on 2 AVX2 cores)",
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 11-12 minutes on 2 AVX2 Zen 3 cores)",
                        description="Generate the demo scene into OUT/scene (if absent), run the pipeline on it "
                        "and print the result table.")
     d.add_argument("--out", default="runs/demo", help="run folder (default %(default)s)")

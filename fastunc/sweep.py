@@ -6,6 +6,11 @@ seed (``scripts/reproduce_tables.py``).  A list of units is the whole definition
 :func:`run_units` runs that one list either
 
 - ``serial``: in list order, in this process: what fastunc always did, no Ray needed; or
+- ``local``: side by side in child processes on this machine, no Ray needed: a unit starts as soon
+  as the units it depends on are done and a core is free, with an equal share of the free cores
+  among the units ready at that moment (at most its ``cpus``); ``fastunc pipeline`` / ``demo`` use it
+  so that independent stages (the U-NeRF fit and the base E-SCRNet, the finetuning and its control)
+  run at once; or
 - ``ray``: each unit becomes a Ray task once the units it depends on are done, reserving the CPUs it
   runs threads on and the memory it peaks at.  By default on a local Ray started in this process on
   this machine's cores; ``address`` joins a running cluster (every node must see the run folders at
@@ -57,7 +62,7 @@ __all__ = ["Unit", "ENGINES", "MEMORY_GB", "check_units", "run_units", "ray_avai
 
 log = logging.getLogger(__name__)
 
-ENGINES = ("auto", "ray", "serial")
+ENGINES = ("auto", "ray", "serial", "local")
 #: Memory a pipeline stage reserves under Ray (GB): its peak RSS on RedKitchen at downscale 2
 #: (docs/BENCHMARKS.md: fit 1.8 GB, E-SCRNet training about 1 GB) with a margin.  Ray only counts
 #: reservations; a unit that needs more is not stopped, but a node is not filled past its memory.
@@ -162,10 +167,10 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
         engine = "ray" if ray_available() else "serial"
         if engine == "serial" and address:
             raise ValueError("address: needs Ray, which is not installed (pip install 'fastunc[cluster]')")
-    if engine == "serial":
+    if engine in ("serial", "local"):
         if address:
             raise ValueError("address: only with the Ray engine")
-        return _run_serial(units, on_done, progress)
+        return _run_serial(units, on_done, progress) if engine == "serial" else _run_local(units, on_done, cpus)
     if not ray_available():
         raise ValueError("engine 'ray': Ray is not installed (pip install 'fastunc[cluster]')")
     import ray
@@ -194,6 +199,39 @@ def _run_serial(units: list[Unit], on_done, progress) -> dict[str, Any]:
         out = _execute(u.fn, u.args, {d: results[d] for d in u.deps}, u.cpus, in_worker=False)
         results[u.name] = out["result"]
         on_done(u, out["result"], out)
+    return results
+
+
+def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
+    """The ``local`` engine: each unit in a fresh spawned child (its own Taichi and torch, initialised
+    with the threads it was given), started once its dependencies are done and a core is free."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from .threads import available_cores
+
+    total = int(cpus or available_cores())
+    results: dict[str, Any] = {}
+    pending, running, free = list(units), {}, total
+    pool = cf.ProcessPoolExecutor(max_workers=total, mp_context=mp.get_context("spawn"), max_tasks_per_child=1)
+    try:
+        while pending or running:
+            ready = [u for u in pending if all(d in results for d in u.deps)]
+            while ready and free > 0:
+                u = ready.pop(0)
+                n = max(1, min(int(u.cpus), free // (len(ready) + 1)))  # a fair share of what is free now
+                pending.remove(u)
+                running[pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True)] = (u, n)
+                free -= n
+            done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                u, n = running.pop(fut)
+                free += n
+                out = fut.result()  # a unit's exception is re-raised here
+                results[u.name] = out["result"]
+                on_done(u, out["result"], {**out, "cpus": n})
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # units still running finish (their outputs resume)
     return results
 
 

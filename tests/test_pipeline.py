@@ -118,6 +118,20 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert [r["net"] for r in report["results"]] == ["real", "finetuned"]
 
 
+def test_local_engine_runs_the_same_stages_and_resumes(scene, tmp_path):
+    # the stages side by side in child processes: every stage runs once, the report is complete,
+    # and a second run (serial) finds everything done
+    out = tmp_path / "local"
+    report = run_pipeline(_cfg(scene, out), engine="local")
+    assert set(_status(report).values()) == {"ran"} and len(report["results"]) == 3
+    assert all(r["summary"]["n_queries"] == 3 for r in report["results"])
+    assert (out / "report.md").is_file() and (out / "figures" / "cdf.png").is_file()
+    report = run_pipeline(_cfg(scene, out), progress=lambda s: None)
+    assert set(_status(report).values()) == {"skipped"}
+    with pytest.raises(ValueError, match="engine"):
+        run_pipeline(_cfg(scene, out), engine="threads")
+
+
 def test_config_errors(scene, tmp_path):
     with pytest.raises(ValueError, match="unknown option"):
         PipelineConfig.from_dict({"scene": "x", "itres": 3})

@@ -217,6 +217,35 @@ def _div0(inputs):
     return 1 / 0
 
 
+def _threads(inputs):
+    import torch
+
+    return {"env": os.environ.get("FASTUNC_THREADS"), "torch": torch.get_num_threads(), "pid": os.getpid(),
+            "start": time.time()}
+
+
+def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(tmp_path):
+    # x and y are ready together: one core each, at once, in two child processes; "after" waits for both
+    # and, alone, gets both cores; the result of every unit reaches its dependants and on_done
+    units = [Unit("x", _stamp, (1.5,), cpus=2), Unit("y", _stamp, (1.5,), cpus=2),
+             Unit("after", _threads, deps=("x", "y"), cpus=2), Unit("sum", _add, (1,), deps=("after",))]
+    infos = {}
+    res = run_units(units, engine="local", cpus=2, on_done=lambda u, r, info: infos.setdefault(u.name, info))
+    x, y = res["x"], res["y"]
+    assert x["pid"] != y["pid"] and x["start"] < y["end"] and y["start"] < x["end"]  # in parallel
+    assert os.getpid() not in {x["pid"], y["pid"], res["after"]["pid"]}
+    assert infos["x"]["cpus"] == infos["y"]["cpus"] == 1 and infos["after"]["cpus"] == 2
+    assert res["after"]["env"] == "2" and res["after"]["torch"] == 2
+    assert res["after"]["start"] >= max(x["end"], y["end"])  # it waited for both
+    assert res["sum"] == 1
+    # a unit's own error comes back; a unit asking for fewer cores than are free keeps its count
+    with pytest.raises(ZeroDivisionError):
+        run_units([Unit("div", _div0)], engine="local", cpus=2)
+    assert run_units([Unit("one", _threads, cpus=1)], engine="local", cpus=2)["one"]["torch"] == 1
+    with pytest.raises(ValueError, match="address"):
+        run_units([Unit("one", _threads)], engine="local", address="auto")
+
+
 def _tables(out: Path) -> tuple[dict, str]:
     """tables.json's rows and info without the wall times, and the tables rendered from them."""
     res = json.loads((out / "tables.json").read_text())
