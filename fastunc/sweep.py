@@ -204,7 +204,8 @@ def _run_serial(units: list[Unit], on_done, progress) -> dict[str, Any]:
 
 def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
     """The ``local`` engine: each unit in a fresh spawned child (its own Taichi and torch, initialised
-    with the threads it was given), started once its dependencies are done and a core is free."""
+    with the threads it was given), started once its dependencies are done and a core is free.  When a
+    unit fails, the units still running are stopped and its error is raised."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -230,8 +231,14 @@ def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
                 out = fut.result()  # a unit's exception is re-raised here
                 results[u.name] = out["result"]
                 on_done(u, out["result"], {**out, "cpus": n})
+    except BaseException:
+        # a unit failed (or Ctrl-C): stop the others now rather than after their minutes of work; what
+        # they wrote (markers, checkpoints) makes the next run resume them
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        raise
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)  # units still running finish (their outputs resume)
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 

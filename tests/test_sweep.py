@@ -238,9 +238,12 @@ def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(
     assert res["after"]["env"] == "2" and res["after"]["torch"] == 2
     assert res["after"]["start"] >= max(x["end"], y["end"])  # it waited for both
     assert res["sum"] == 1
-    # a unit's own error comes back; a unit asking for fewer cores than are free keeps its count
+    # a unit's own error comes back at once: the unit running beside it (60 s) is stopped, not awaited
+    t0 = time.perf_counter()
     with pytest.raises(ZeroDivisionError):
-        run_units([Unit("div", _div0)], engine="local", cpus=2)
+        run_units([Unit("long", _stamp, (60.0,)), Unit("div", _div0)], engine="local", cpus=2)
+    assert time.perf_counter() - t0 < 30
+    # a unit asking for fewer cores than are free keeps its count
     assert run_units([Unit("one", _threads, cpus=1)], engine="local", cpus=2)["one"]["torch"] == 1
     with pytest.raises(ValueError, match="address"):
         run_units([Unit("one", _threads)], engine="local", address="auto")
