@@ -423,11 +423,13 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     """
     if engine == "local":
         from .sweep import Unit, pipeline_units, run_units
+        from .threads import num_threads
 
         t_all = time.perf_counter()
         before = [Unit(name, _ran_before_unit, (name,)) for name in ran_before]
         units = before + pipeline_units(cfg, after=tuple(ran_before), redo=redo, progress=progress)
-        report = run_units(units, engine="local")["report"]
+        # all the cores FASTUNC_THREADS allows, shared among the stages that run at once
+        report = run_units(units, engine="local", cpus=num_threads())["report"]
         progress(f"report: {Path(cfg.out) / 'report.md'} ({time.perf_counter() - t_all:.0f} s wall, stages side by side)")
         return report
     if engine != "serial":
@@ -624,7 +626,7 @@ DEMO_SETTINGS: dict = {
     "render": {},
     # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the
     # control's steps move its median by +0.03 / -0.06 / -0.13 cm over 3 seeds; 3000 or 3500 steps:
-    # -0.1 to -0.5 cm) in the 10-minute budget; docs/RESULTS.md, "the demo in ten minutes"
+    # -0.1 to -0.5 cm) at 60 % of the FLOPs of 8 x 3000; docs/RESULTS.md, "The demo in (about) ten minutes"
     "scr": {"steps": 4000, "batch_size": 4, "ckpt_every": 500},
     "finetune": {"lr": 5e-4, "steps": 700},  # views and control: same steps, schedule and seed
     "select": {},
