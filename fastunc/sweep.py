@@ -167,10 +167,12 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
         engine = "ray" if ray_available() else "serial"
         if engine == "serial" and address:
             raise ValueError("address: needs Ray, which is not installed (pip install 'fastunc[cluster]')")
-    if engine in ("serial", "local"):
-        if address:
-            raise ValueError("address: only with the Ray engine")
-        return _run_serial(units, on_done, progress) if engine == "serial" else _run_local(units, on_done, cpus)
+    if engine in ("serial", "local") and address:
+        raise ValueError("address: only with the Ray engine")
+    if engine == "serial":
+        return _run_serial(units, on_done, progress)
+    if engine == "local":
+        return _run_local(units, on_done, cpus)
     if not ray_available():
         raise ValueError("engine 'ray': Ray is not installed (pip install 'fastunc[cluster]')")
     import ray
