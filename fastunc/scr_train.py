@@ -41,7 +41,7 @@ from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_wr
 from .progress import progress_bar
 from .scene import downscale_frame, load_scene, load_spaced, scene_bounds
 from .scr_net import NetConfig, SCRNet
-from .threads import torch_threads
+from .threads import follow_grant, torch_threads
 
 __all__ = [
     "TrainConfig",
@@ -677,6 +677,7 @@ def run_train(cfg: TrainConfig) -> Path:
                 log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
                 break
             progress = max(step / cfg.steps, elapsed / budget if budget > 0 else 0.0)
+            follow_grant()  # under the pipeline's local engine: take cores other stages freed
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(progress)
             idx = batches.next(rng)

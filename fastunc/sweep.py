@@ -8,7 +8,8 @@ seed (``scripts/reproduce_tables.py``).  A list of units is the whole definition
 - ``serial``: in list order, in this process: what fastunc always did, no Ray needed; or
 - ``local``: side by side in child processes on this machine, no Ray needed: a unit starts as soon
   as the units it depends on are done and a core is free, with an equal share of the free cores
-  among the units ready at that moment (at most its ``cpus``); ``fastunc pipeline`` / ``demo`` use it
+  among the units ready at that moment (at most its ``cpus``), and cores that fall idle lent to the
+  running units that can grow (torch training); ``fastunc pipeline`` / ``demo`` use it
   so that independent stages (the U-NeRF fit and the base E-SCRNet, the finetuning and its control)
   run at once; or
 - ``ray``: each unit becomes a Ray task once the units it depends on are done, reserving the CPUs it
@@ -89,6 +90,7 @@ class Unit:
     deps: tuple[str, ...] = ()  # names of units listed before this one
     cpus: int = 1  # threads it runs on = CPUs it reserves under Ray
     memory_gb: float = 1.0  # memory it reserves under Ray
+    grows: bool = False  # local engine: may take cores others free while it runs (fastunc.threads.follow_grant)
 
 
 def check_units(units: list[Unit]) -> None:
@@ -112,13 +114,29 @@ def _say(msg: str) -> None:
     print(f"[sweep] {msg}", file=sys.stderr, flush=True)
 
 
-def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool) -> dict:
-    """Run one unit with ``cpus`` threads; returns its result with where and how long it ran."""
+#: In a child of the local engine: the shared array of the cores granted to each unit (by slot).
+_POOL_GRANTS = None
+
+
+def _bind_pool(grants) -> None:
+    """Local engine's pool initialiser: keep the shared grant array (passed at the child's spawn)."""
+    global _POOL_GRANTS
+    _POOL_GRANTS = grants
+
+
+def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool, slot: int | None = None) -> dict:
+    """Run one unit with ``cpus`` threads; returns its result with where and how long it ran.
+
+    ``slot``: under the local engine, the unit's index in the grant array, so that a unit that grows
+    follows what it is granted while it runs (:func:`fastunc.threads.follow_grant`)."""
     import torch
+
+    from .threads import bind_grant
 
     if in_worker:  # Taichi reads it at its (once per process) initialisation
         os.environ["FASTUNC_THREADS"] = str(int(cpus))
     torch.set_num_threads(int(cpus))
+    bind_grant(_POOL_GRANTS, slot if _POOL_GRANTS is not None else None)
     t0 = time.perf_counter()
     result = fn(*args, inputs)
     return {"result": result, "seconds": time.perf_counter() - t0, "pid": os.getpid(), "host": socket.gethostname()}
@@ -206,33 +224,62 @@ def _run_serial(units: list[Unit], on_done, progress) -> dict[str, Any]:
 
 def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
     """The ``local`` engine: each unit in a fresh spawned child (its own Taichi and torch, initialised
-    with the threads it was given), started once its dependencies are done and a core is free.  When a
-    unit fails, the units still running are stopped and its error is raised."""
+    with the threads it was given), started once its dependencies are done and a core is free.
+
+    Cores: a unit starts with a fair share of the free cores among the units ready then (at most its
+    ``cpus``).  Cores left idle while units run are lent to the running units that grow (``grows``,
+    up to their ``cpus``), and taken back when a unit becomes ready and finds no free core; the grant
+    lives in shared memory that the growing unit's training loop follows once per step.  When a unit
+    fails, the units still running are stopped and its error is raised."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     from .threads import available_cores
 
     total = int(cpus or available_cores())
+    ctx = mp.get_context("spawn")
+    grants = ctx.RawArray("i", len(units))  # cores each unit holds now (0: not running); children read theirs
+    slot = {u.name: i for i, u in enumerate(units)}
     results: dict[str, Any] = {}
-    pending, running, free = list(units), {}, total
-    pool = cf.ProcessPoolExecutor(max_workers=total, mp_context=mp.get_context("spawn"), max_tasks_per_child=1)
+    pending, running, started, peak = list(units), {}, {}, {}
+
+    def free() -> int:
+        return total - sum(grants[slot[u.name]] for u in running.values())
+
+    def grant(u: Unit, n: int) -> None:
+        grants[slot[u.name]] = n
+        peak[u.name] = max(peak.get(u.name, 0), n)
+
+    pool = cf.ProcessPoolExecutor(max_workers=total, mp_context=ctx, max_tasks_per_child=1,
+                                  initializer=_bind_pool, initargs=(grants,))
     try:
         while pending or running:
             ready = [u for u in pending if all(d in results for d in u.deps)]
-            while ready and free > 0:
+            while free() < len(ready):  # ready units waiting: take back the cores lent to growing units
+                lent = [u for u in running.values() if grants[slot[u.name]] > started[u.name]]
+                if not lent:
+                    break
+                u = max(lent, key=lambda v: grants[slot[v.name]])
+                grants[slot[u.name]] -= 1
+            while ready and free() > 0:
                 u = ready.pop(0)
-                n = max(1, min(int(u.cpus), free // (len(ready) + 1)))  # a fair share of what is free now
+                n = max(1, min(int(u.cpus), free() // (len(ready) + 1)))  # a fair share of what is free now
                 pending.remove(u)
-                running[pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True)] = (u, n)
-                free -= n
+                started[u.name] = n
+                grant(u, n)
+                fut = pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True, slot[u.name])
+                running[fut] = u
+            growing = [u for u in running.values() if u.grows]
+            while free() > 0 and any(grants[slot[u.name]] < u.cpus for u in growing):  # lend idle cores
+                u = min((v for v in growing if grants[slot[v.name]] < v.cpus), key=lambda v: grants[slot[v.name]])
+                grant(u, grants[slot[u.name]] + 1)
             done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
             for fut in done:
-                u, n = running.pop(fut)
-                free += n
-                out = fut.result()  # a unit's exception is re-raised here
+                u = running.pop(fut)
+                grants[slot[u.name]] = 0
+                out = fut.result()  # a unit's own exception is re-raised here
                 results[u.name] = out["result"]
-                on_done(u, out["result"], {**out, "cpus": n})
+                on_done(u, out["result"], {**out, "cpus": started[u.name], "cpus_peak": peak[u.name]})
     except BaseException:
         # a unit failed (or Ctrl-C): stop the others now rather than after their minutes of work; what
         # they wrote (markers, checkpoints) makes the next run resume them
@@ -354,6 +401,11 @@ def demo_scene_unit(run: str, progress, inputs: dict) -> dict:
     return {"stage": "scene", "ran": ensure_demo_scene(run, progress)}
 
 
+#: Pipeline stages whose thread count may grow while they run (torch training loops that call
+#: :func:`fastunc.threads.follow_grant`; Taichi fixes its threads when it starts).
+GROWING_STAGES = ("scr", "finetune", "control")
+
+
 def _stage_cpus(stage: str, configs: dict) -> int:
     from .threads import num_threads, resolve_threads
 
@@ -383,7 +435,7 @@ def pipeline_units(cfg, *, prefix: str = "", after: tuple[str, ...] = (), redo: 
     progress = progress or pipeline_say
     units = [Unit(prefix + stage, _stage_unit, (cfg, stage, tuple(redo), invocation, progress),
                   deps=tuple(after) + tuple(prefix + d for d in deps), cpus=_stage_cpus(stage, configs),
-                  memory_gb=MEMORY_GB[stage]) for stage, deps in STAGES.items()]
+                  memory_gb=MEMORY_GB[stage], grows=stage in GROWING_STAGES) for stage, deps in STAGES.items()]
     units.append(Unit(prefix + "report", _report_unit, (cfg,), deps=tuple(after) + tuple(prefix + s for s in STAGES),
                       memory_gb=MEMORY_GB["report"]))
     return units

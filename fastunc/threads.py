@@ -6,6 +6,12 @@ Environment:
 Stage configs (``scr``, ``select``, ``localize``) carry ``threads = 0`` by default, meaning
 :func:`num_threads`; :func:`torch_threads` is where that becomes a count. Kept free of Taichi so
 that the torch-only stages do not import it.
+
+Growing units.  Under :mod:`fastunc.sweep`'s ``local`` engine, a unit that may grow (``Unit.grows``:
+the torch training stages) is handed the cores that other units free while it runs: the engine
+writes the unit's current grant into shared memory (:func:`bind_grant`, in the child), and the
+training loop calls :func:`follow_grant` once per step, which sets torch's thread count to it.
+Outside that engine :func:`follow_grant` leaves the count alone.
 """
 
 from __future__ import annotations
@@ -14,7 +20,10 @@ import os
 
 import torch
 
-__all__ = ["available_cores", "num_threads", "resolve_threads", "torch_threads"]
+__all__ = ["available_cores", "bind_grant", "follow_grant", "num_threads", "resolve_threads", "torch_threads"]
+
+#: (shared int array, slot) when this process runs a unit of the local engine that may grow.
+_GRANT: tuple | None = None
 
 
 def available_cores() -> int:
@@ -54,3 +63,23 @@ def torch_threads(n: int = 0) -> int:
     n = resolve_threads(n)
     torch.set_num_threads(n)
     return n
+
+
+def bind_grant(grants, slot: int | None) -> None:
+    """Make :func:`follow_grant` read ``grants[slot]`` (a shared ``multiprocessing`` int array the
+    local engine writes); ``slot=None`` unbinds."""
+    global _GRANT
+    _GRANT = None if slot is None else (grants, int(slot))
+
+
+def follow_grant() -> int:
+    """Torch's CPU thread count after following the local engine's current grant for this unit.
+
+    Cheap (one shared-memory read): meant to be called once per training step.  Without a bound
+    grant (serial runs, Ray, the CLI stages) the count is left as it is.
+    """
+    if _GRANT is not None:
+        n = int(_GRANT[0][_GRANT[1]])
+        if n >= 1 and n != torch.get_num_threads():
+            torch.set_num_threads(n)
+    return torch.get_num_threads()

@@ -249,6 +249,40 @@ def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(
         run_units([Unit("one", _threads)], engine="local", address="auto")
 
 
+def _grower(inputs):
+    """A growing unit: follow the engine's grant (as a training loop does per step) until torch's thread
+    count has been 1 and then 3; returns the counts seen in order (repeats dropped)."""
+    from fastunc.threads import follow_grant
+
+    seen, t0 = [], time.time()
+    while time.time() - t0 < 120:
+        n = follow_grant()
+        if not seen or seen[-1] != n:
+            seen.append(n)
+        if 1 in seen and seen[-1] == 3:
+            break
+        time.sleep(0.02)
+    return seen
+
+
+def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back():
+    # 3 cores: the grower starts beside "a" with 1 core and is lent the idle third at once (2); when
+    # "a" ends, "b" and "c" become ready together and find one free core: one core lent to the grower
+    # comes back (1) so that both start; when they end it is lent all three (its cpus)
+    units = [Unit("grower", _grower, cpus=3, grows=True), Unit("a", _stamp, (1.0,)),
+             Unit("b", _stamp, (1.0,), deps=("a",)), Unit("c", _stamp, (1.0,), deps=("a",))]
+    infos = {}
+    res = run_units(units, engine="local", cpus=3, on_done=lambda u, r, info: infos.setdefault(u.name, info))
+    seen = res["grower"]  # b and c may end one after the other: 2, 1, (2,) 3
+    assert seen[:2] == [2, 1] and seen[-1] == 3 and seen[1:] == sorted(seen[1:]), seen
+    assert infos["grower"]["cpus"] == 1 and infos["grower"]["cpus_peak"] == 3
+    b, c = res["b"], res["c"]
+    assert b["start"] < c["end"] and c["start"] < b["end"]  # both ran at once (no core waited for the grower)
+    # a unit that does not grow keeps the count it started with, however many cores fall idle
+    res = run_units([Unit("fixed", _threads, cpus=2), Unit("short", _stamp, (0.1,))], engine="local", cpus=2)
+    assert res["fixed"]["torch"] == 1
+
+
 def _tables(out: Path) -> tuple[dict, str]:
     """tables.json's rows and info without the wall times, and the tables rendered from them."""
     res = json.loads((out / "tables.json").read_text())

@@ -6,7 +6,7 @@ import torch
 from fastunc.localize import LocalizeConfig
 from fastunc.scr_train import TrainConfig
 from fastunc.select import SelectConfig
-from fastunc.threads import available_cores, num_threads, resolve_threads, torch_threads
+from fastunc.threads import available_cores, bind_grant, follow_grant, num_threads, resolve_threads, torch_threads
 
 
 def test_zero_follows_the_environment(monkeypatch):
@@ -50,3 +50,24 @@ def test_bad_environment_is_named(monkeypatch):
         num_threads()
     with pytest.raises(ValueError, match="threads"):
         TrainConfig(scene="x", threads=-2)
+
+
+def test_follow_grant_sets_torch_to_the_bound_grant_and_nothing_without_one():
+    import multiprocessing as mp
+
+    before = torch.get_num_threads()
+    grants = mp.get_context("spawn").RawArray("i", 2)
+    try:
+        torch.set_num_threads(1)
+        assert follow_grant() == 1  # not bound: left alone
+        bind_grant(grants, 1)
+        grants[1] = 2
+        assert follow_grant() == 2 and torch.get_num_threads() == 2
+        grants[1] = 0  # a slot not (or no longer) granted: left alone
+        assert follow_grant() == 2
+        bind_grant(grants, None)
+        grants[1] = 1
+        assert follow_grant() == 2
+    finally:
+        bind_grant(None, None)
+        torch.set_num_threads(before)
