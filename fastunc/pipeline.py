@@ -42,9 +42,9 @@ thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
 absent) with :data:`DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its plateau
-(4000 steps of 4 images, L1 warm-up) and both finetuning arms of 700 steps — 11.4 min on a quiet
-2-core AVX2 (Zen 3) host with the ``local`` engine (fit 260 s beside E-SCRNet 495 s, then finetune
-136 s beside control 108 s), 12.0 min serially; the 10-minute target is missed (docs/BENCHMARKS.md).
+(4000 steps of 4 images, L1 warm-up) and both finetuning arms of 700 steps — 8.7 min on a quiet
+2-core AVX2 (Zen 3) host with the ``local`` engine (fit 239 s beside E-SCRNet 381 s, which takes the
+fit's core once the fit and render end; then finetune 102 s beside control 95 s; docs/BENCHMARKS.md).
 
 The CLI runs the stages with the ``local`` engine of :func:`fastunc.sweep.run_units` (``--engine
 local``, the default): stages whose dependencies are done run side by side in child processes, each
@@ -617,7 +617,7 @@ def _report_md(r: dict) -> str:
 # demo
 
 #: ``fastunc demo``: settings over the pipeline defaults, sized for about 10 minutes on two cores (measured:
-#: 11.4 min on 2 Zen 3 cores with the local engine; docs/BENCHMARKS.md).
+#: 8.7 min on 2 Zen 3 cores with the local engine; docs/BENCHMARKS.md).
 DEMO_SETTINGS: dict = {
     "every": 4,  # 30 of the 120 training frames
     "k": 16,
@@ -729,7 +729,7 @@ def register_cli(sub) -> None:
     _common(p)
     p.set_defaults(func=_pipeline_cli)
 
-    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 11-12 minutes on 2 AVX2 Zen 3 cores)",
+    d = sub.add_parser("demo", help="the whole pipeline on the built-in demo scene (about 9 minutes on 2 AVX2 Zen 3 cores)",
                        description="Generate the demo scene into OUT/scene (if absent), run the pipeline on it "
                        "and print the result table.")
     d.add_argument("--out", default="runs/demo", help="run folder (default %(default)s)")

@@ -235,13 +235,13 @@ class Reproduction:
                 tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
                                          **({} if pruned else _NO_PRUNE_TRAIN))
                 units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
-                                  deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem))
+                                  deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
             if seed == 0:
                 # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
                 for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
                     tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
                     units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
-                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem))
+                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
         return units
 
     def on_done(self, unit: Unit, result, info: dict) -> None:
