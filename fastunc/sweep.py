@@ -118,10 +118,13 @@ def _say(msg: str) -> None:
 _POOL_GRANTS = None
 
 
-def _bind_pool(grants) -> None:
-    """Local engine's pool initialiser: keep the shared grant array (passed at the child's spawn)."""
+def _bind_pool(grants, log_level: int, log_format: str | None) -> None:
+    """Local engine's pool initialiser: keep the shared grant array (passed at the child's spawn) and
+    log as the parent does (its root level, and its handler's format when it has one: ``-v``)."""
     global _POOL_GRANTS
     _POOL_GRANTS = grants
+    if log_format is not None:
+        logging.basicConfig(level=log_level, format=log_format)
 
 
 def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool, slot: int | None = None) -> dict:
@@ -250,8 +253,12 @@ def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
         grants[slot[u.name]] = n
         peak[u.name] = max(peak.get(u.name, 0), n)
 
-    pool = cf.ProcessPoolExecutor(max_workers=total, mp_context=ctx, max_tasks_per_child=1,
-                                  initializer=_bind_pool, initargs=(grants,))
+    root = logging.getLogger()
+    fmt = None  # the parent configured no logging (a library call): neither do the children
+    if root.handlers:
+        fmt = getattr(root.handlers[0].formatter, "_fmt", None) or logging.BASIC_FORMAT
+    pool = cf.ProcessPoolExecutor(max_workers=total, mp_context=ctx, max_tasks_per_child=1, initializer=_bind_pool,
+                                  initargs=(grants, root.getEffectiveLevel(), fmt))
     try:
         while pending or running:
             ready = [u for u in pending if all(d in results for d in u.deps)]

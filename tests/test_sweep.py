@@ -283,6 +283,35 @@ def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back():
     assert res["fixed"]["torch"] == 1
 
 
+def _logs(inputs):
+    import logging
+
+    logging.getLogger("fastunc.test_child").info("hello from a child of the local engine")
+    return os.getpid()
+
+
+def test_local_engine_children_log_as_the_parent_does(capfd):
+    # `fastunc -v pipeline` configures INFO logging in the parent: the stages' INFO lines, logged in the
+    # children, must reach the terminal too; without -v (WARNING) they stay quiet
+    import logging
+
+    root = logging.getLogger()
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    level = root.level
+    root.addHandler(handler)
+    try:
+        for lvl, shown in ((logging.INFO, True), (logging.WARNING, False)):
+            root.setLevel(lvl)
+            pid = run_units([Unit("log", _logs)], engine="local", cpus=1)["log"]
+            err = capfd.readouterr().err
+            assert pid != os.getpid()
+            assert ("hello from a child of the local engine" in err) is shown, err
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+
+
 def _tables(out: Path) -> tuple[dict, str]:
     """tables.json's rows and info without the wall times, and the tables rendered from them."""
     res = json.loads((out / "tables.json").read_text())
