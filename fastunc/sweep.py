@@ -130,8 +130,8 @@ def _bind_pool(grants, log_level: int, log_format: str | None) -> None:
 def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool, slot: int | None = None) -> dict:
     """Run one unit with ``cpus`` threads; returns its result with where and how long it ran.
 
-    ``slot``: under the local engine, the unit's index in the grant array, so that a unit that grows
-    follows what it is granted while it runs (:func:`fastunc.threads.follow_grant`)."""
+    ``slot``: under the local engine, a growing unit's index in the grant array, so that it follows
+    what it is granted while it runs (:func:`fastunc.threads.follow_grant`); ``None`` otherwise."""
     import torch
 
     from .threads import bind_grant
@@ -139,7 +139,7 @@ def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool
     if in_worker:  # Taichi reads it at its (once per process) initialisation
         os.environ["FASTUNC_THREADS"] = str(int(cpus))
     torch.set_num_threads(int(cpus))
-    bind_grant(_POOL_GRANTS, slot if _POOL_GRANTS is not None else None)
+    bind_grant(_POOL_GRANTS, slot)
     t0 = time.perf_counter()
     result = fn(*args, inputs)
     return {"result": result, "seconds": time.perf_counter() - t0, "pid": os.getpid(), "host": socket.gethostname()}
@@ -274,7 +274,8 @@ def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
                 pending.remove(u)
                 started[u.name] = n
                 grant(u, n)
-                fut = pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True, slot[u.name])
+                fut = pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True,
+                                  slot[u.name] if u.grows else None)
                 running[fut] = u
             growing = [u for u in running.values() if u.grows]
             while free() > 0 and any(grants[slot[u.name]] < u.cpus for u in growing):  # lend idle cores

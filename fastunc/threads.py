@@ -67,9 +67,9 @@ def torch_threads(n: int = 0) -> int:
 
 def bind_grant(grants, slot: int | None) -> None:
     """Make :func:`follow_grant` read ``grants[slot]`` (a shared ``multiprocessing`` int array the
-    local engine writes); ``slot=None`` unbinds."""
+    local engine writes); ``grants`` or ``slot`` None unbinds."""
     global _GRANT
-    _GRANT = None if slot is None else (grants, int(slot))
+    _GRANT = None if grants is None or slot is None else (grants, int(slot))
 
 
 def follow_grant() -> int:
