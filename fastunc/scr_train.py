@@ -96,6 +96,8 @@ class TrainConfig:
     aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
     aug_shift: float = 0.2  # max translation, fraction of the image size (0 = off): zero padding lets a CNN learn
     # absolute image position, shifts break that (docs/RESULTS.md, "E-SCRNet: the gap is generalisation")
+    crop: float = 1.0  # training crops: side as a fraction of the image's (1 = whole images); a random window of
+    # the augmented image, so 0.5 with 4× the batch costs the same pixels a step from 4× as many views
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
@@ -137,6 +139,8 @@ class TrainConfig:
             raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
         if not 0.0 <= self.aug_shift < 1.0:
             raise ValueError(f"aug_shift: must be in [0, 1), got {self.aug_shift}")
+        if not 0.0 < self.crop <= 1.0:
+            raise ValueError(f"crop: must be in (0, 1], got {self.crop}")
         self.extra = [str(e) for e in self.extra]
 
 
@@ -311,10 +315,12 @@ class SCRDataset:
     Augmentation (seeded by the generator passed to :meth:`sample`): in-plane rotation and scale
     about the image centre and a translation of up to ``aug_shift`` × (W, H) (the image is warped,
     the targets are looked up at the *source* pixel of each output cell, so they stay exact),
-    brightness and contrast.
+    brightness and contrast; with ``cfg.crop < 1`` a random window of the warped image, of side
+    ``crop`` × (W, H) rounded down to the output stride (at least one cell), is what the net sees.
 
     ``sample`` returns ``image_B3HW`` float32 (0..255), ``coords_B3hw`` float32, ``mask_Bhw`` bool,
-    ``weight_Bhw`` float32, where ``h, w = H/8, W/8``.
+    ``weight_Bhw`` float32, where ``H, W`` are the image's (the crop's when augmenting with a crop)
+    and ``h, w = H/8, W/8``.
     """
 
     def __init__(self, views: list[ViewTargets], cfg: TrainConfig):
@@ -330,7 +336,10 @@ class SCRDataset:
         """One sample (augmented if ``rng`` is given): image [3,H,W], coords [3,h,w], mask, weight [h,w]."""
         v = self.views[idx]
         H, W = v.weight.shape
-        h, w = H // STRIDE, W // STRIDE
+        Ho, Wo = H, W  # size the net sees
+        if rng is not None and self.cfg.crop < 1.0:
+            Ho, Wo = (max(STRIDE, int(n * self.cfg.crop) // STRIDE * STRIDE) for n in (H, W))
+        h, w = Ho // STRIDE, Wo // STRIDE
         img = v.rgb
         # output cell centres in (column, row) pixel-index coordinates
         ys, xs = np.meshgrid(np.arange(h) * STRIDE + STRIDE // 2, np.arange(w) * STRIDE + STRIDE // 2, indexing="ij")
@@ -341,7 +350,9 @@ class SCRDataset:
             M = cv2.getRotationMatrix2D(((W - 1) / 2.0, (H - 1) / 2.0), angle, scale)
             if c.aug_shift > 0:
                 M[:, 2] += rng.uniform(-c.aug_shift, c.aug_shift, 2) * (W, H)
-            img = cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            if (Ho, Wo) != (H, W):  # the window's corner in the warped image
+                M[:, 2] -= (rng.integers(0, W - Wo + 1), rng.integers(0, H - Ho + 1))
+            img = cv2.warpAffine(img, M, (Wo, Ho), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             Minv = cv2.invertAffineTransform(M)
             src_x = Minv[0, 0] * xs + Minv[0, 1] * ys + Minv[0, 2]
             src_y = Minv[1, 0] * xs + Minv[1, 1] * ys + Minv[1, 2]
@@ -782,6 +793,7 @@ def _train_cmd(args: argparse.Namespace) -> int:
         view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
         eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
         aug_rotation_deg=args.aug_rotation_deg, aug_scale=args.aug_scale, aug_shift=args.aug_shift,
+        crop=args.crop,
     )
     run_train(cfg)
     return 0
@@ -826,6 +838,8 @@ def register_cli(subparsers) -> None:
                    help="scale drawn log-uniformly in [1/s, s] (default %(default)s)")
     t.add_argument("--aug-shift", type=float, default=d.aug_shift,
                    help="max translation, fraction of the image size (default %(default)s)")
+    t.add_argument("--crop", type=float, default=d.crop,
+                   help="train on random crops of this fraction of the image side (default %(default)s: whole images)")
     t.add_argument("--max-color-var", type=float, default=d.max_color_var)
     t.add_argument("--max-depth-var", type=float, default=d.max_depth_var)
     t.add_argument("--min-opacity", type=float, default=d.min_opacity)

@@ -92,22 +92,53 @@ def _pixel_view(H=48, W=64):
     return ViewTargets("px", rgb, np.stack([u, v, np.zeros_like(u)], -1), np.ones((H, W), np.float32))
 
 
-@pytest.mark.parametrize("shift", [0.0, 0.25])
-def test_augmentation_keeps_targets_consistent(shift):
-    cfg = TrainConfig(scene="", aug_rotation_deg=15, aug_scale=1.3, aug_shift=shift, aug_brightness=0, aug_contrast=0)
+@pytest.mark.parametrize("shift, crop, hw", [(0.0, 1.0, (48, 64)), (0.25, 1.0, (48, 64)), (0.25, 0.5, (24, 32)),
+                                              (0.0, 0.7, (32, 40))])
+def test_augmentation_keeps_targets_consistent(shift, crop, hw):
+    cfg = TrainConfig(scene="", aug_rotation_deg=15, aug_scale=1.3, aug_shift=shift, aug_brightness=0, aug_contrast=0,
+                      crop=crop)
     ds = SCRDataset([_pixel_view()], cfg)
     rng = np.random.default_rng(0)
+    h, w = hw[0] // 8, hw[1] // 8
+    checked = 0
     for _ in range(5):
         img, coords, mask, weight = ds.item(0, rng)
-        assert img.shape == (3, 48, 64) and coords.shape == (3, 6, 8) and mask.shape == (6, 8)
+        assert img.shape == (3, *hw) and coords.shape == (3, h, w) and mask.shape == (h, w)
         ys, xs = np.nonzero(mask)
-        assert len(ys) > 10
+        checked += len(ys)
         # the augmented image at a cell centre shows the pixel whose coordinates are the target
         seen_u = img[0, ys * 8 + 4, xs * 8 + 4] / 2
         seen_v = img[1, ys * 8 + 4, xs * 8 + 4] / 2
         assert np.abs(seen_u - coords[0, ys, xs]).max() <= 1.0
         assert np.abs(seen_v - coords[1, ys, xs]).max() <= 1.0
         assert (weight[~mask] == 0).all() and (coords[:, ~mask] == 0).all()
+    assert checked >= 5 * h * w // 3  # most cells of the samples were compared
+
+
+def test_crops_are_random_windows_of_the_image():
+    cfg = TrainConfig(scene="", aug_rotation_deg=0, aug_scale=1.0, aug_shift=0.0, aug_brightness=0, aug_contrast=0,
+                      crop=0.5)
+    ds = SCRDataset([_pixel_view()], cfg)
+    rng = np.random.default_rng(2)
+    corners = set()
+    for _ in range(12):
+        img, coords, mask, _ = ds.item(0, rng)
+        assert img.shape == (3, 24, 32) and mask.all()  # a window inside the image: every cell has its target
+        ys, xs = np.mgrid[0:3, 0:4]
+        du, dv = coords[0] - (xs * 8 + 4), coords[1] - (ys * 8 + 4)
+        assert np.ptp(du) == 0 and np.ptp(dv) == 0  # one common offset: the window's corner
+        assert 0 <= du.min() <= 64 - 32 and 0 <= dv.min() <= 48 - 24
+        corners.add((int(du[0, 0]), int(dv[0, 0])))
+    assert len(corners) >= 10  # drawn per sample
+    batch = ds.sample([0, 0, 0], rng)
+    assert batch["image_B3HW"].shape == (3, 3, 24, 32) and batch["coords_B3hw"].shape == (3, 3, 3, 4)
+    full = ds.item(0, None)  # no augmentation, no crop: the learning curve and prediction see whole images
+    assert full[0].shape == (3, 48, 64)
+    tiny = SCRDataset([_pixel_view()], TrainConfig(scene="", crop=0.05)).item(0, rng)
+    assert tiny[0].shape == (3, 8, 8)  # at least one output cell
+    for bad in (0.0, 1.5, -0.5):
+        with pytest.raises(ValueError, match="crop"):
+            TrainConfig(scene="", crop=bad)
 
 
 def test_shift_augmentation_translates_the_image():
