@@ -710,6 +710,8 @@ def run_train(cfg: TrainConfig) -> Path:
                 curve_point()
             if step % cfg.ckpt_every == 0:
                 save(final=False)
+        if eval_frames and step % eval_every != 0 and step < cfg.steps:
+            curve_point()  # stopped by the time budget: the curve ends where the net does
     finally:
         bar.close()
         hist.close()

@@ -380,6 +380,20 @@ def test_learning_curve_is_logged(trained):
     assert all(b["seconds"] >= a["seconds"] for a, b in zip(pts, pts[1:]))
 
 
+def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "budget"), steps=100_000, minutes=0.03, seed=0,
+                      **{**TINY, "log_every": 1})
+    run_train(cfg)
+    hist = [json.loads(line) for line in (tmp_path / "budget" / "history.jsonl").read_text().splitlines()]
+    ckpt = torch.load(tmp_path / "budget" / "checkpoint.pt", weights_only=False)
+    assert 1 <= ckpt["step"] < 100_000 and not ckpt["final"]
+    assert ckpt["train_seconds"] == pytest.approx(1.8, abs=1.0)
+    # the 1-cycle schedule follows the clock, not the step count: the LR is near its floor at the end
+    assert max(h["lr"] for h in hist) > 0.5 * cfg.lr and hist[-1]["lr"] < 0.1 * cfg.lr
+    pts = [json.loads(line) for line in (tmp_path / "budget" / "curve.jsonl").read_text().splitlines()]
+    assert [p["step"] for p in pts] == [0, ckpt["step"]]  # the curve ends where the net stopped
+
+
 def test_l1_warmup_loss_is_the_l1_loss_on_gamma():
     from fastunc.evidential import evidential_loss, l1_loss
     from fastunc.scr_train import _loss_and_error
