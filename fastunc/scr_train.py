@@ -83,9 +83,9 @@ class TrainConfig:
     extra: list[str] = field(default_factory=list)  # render folders or `fastunc select` files of views to add
     loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
     lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
-    steps: int = 6000  # optimiser steps (the LR schedule spans them)
+    steps: int = 3000  # optimiser steps (the LR schedule spans them); ~30 min at 320×240 on 2 AVX2 cores
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule
-    batch_size: int = 8  # images per step
+    batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
     weight_decay: float = 0.0  # Adam weight decay
     width: int = 32  # net width (see NetConfig)
@@ -96,8 +96,9 @@ class TrainConfig:
     aug_contrast: float = 0.2  # multiplicative contrast in [1 − c, 1 + c]
     aug_shift: float = 0.2  # max translation, fraction of the image size (0 = off): zero padding lets a CNN learn
     # absolute image position, shifts break that (docs/RESULTS.md, "E-SCRNet: the gap is generalisation")
-    crop: float = 1.0  # training crops: side as a fraction of the image's (1 = whole images); a random window of
-    # the augmented image, so 0.5 with 4× the batch costs the same pixels a step from 4× as many views
+    crop: float = 0.0  # training crops: side as a fraction of the image's (1 = whole images; 0 = auto: windows about
+    # 160 px wide, so 0.5 at 320 px and whole images at <= 160 px). A random window of the augmented image: 0.5 with
+    # 4× the batch costs the same pixels a step from 4× as many views (docs/RESULTS.md, "E-SCRNet in 30 minutes")
     max_color_var: float = 0.02  # rendered pixels with σ²_c over this are ignored
     max_depth_var: float = 0.05  # rendered pixels with σ²_z (m²) over this are ignored
     min_opacity: float = 0.5  # rendered pixels with accumulated opacity under this are ignored
@@ -126,10 +127,10 @@ class TrainConfig:
             raise ValueError(f"view_geometry: expected 'tsdf' or 'render', got {self.view_geometry!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision: expected 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-        for name in ("every", "steps", "batch_size", "ckpt_every", "log_every", "eval_frames"):
+        for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("downscale", "eval_every", "threads"):
+        for name in ("downscale", "eval_every", "threads", "batch_size"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         for name in ("real_fraction", "l1_warmup"):
@@ -139,8 +140,8 @@ class TrainConfig:
             raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
         if not 0.0 <= self.aug_shift < 1.0:
             raise ValueError(f"aug_shift: must be in [0, 1), got {self.aug_shift}")
-        if not 0.0 < self.crop <= 1.0:
-            raise ValueError(f"crop: must be in (0, 1], got {self.crop}")
+        if not 0.0 <= self.crop <= 1.0:
+            raise ValueError(f"crop: must be in [0, 1] (0 = auto), got {self.crop}")
         self.extra = [str(e) for e in self.extra]
 
 
@@ -337,7 +338,7 @@ class SCRDataset:
         v = self.views[idx]
         H, W = v.weight.shape
         Ho, Wo = H, W  # size the net sees
-        if rng is not None and self.cfg.crop < 1.0:
+        if rng is not None and 0.0 < self.cfg.crop < 1.0:  # (0: not resolved yet, whole images)
             Ho, Wo = (max(STRIDE, int(n * self.cfg.crop) // STRIDE * STRIDE) for n in (H, W))
         h, w = Ho // STRIDE, Wo // STRIDE
         img = v.rgb
@@ -548,6 +549,25 @@ def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
     return max(1, int(round(fr.rgb.shape[1] / width)))
 
 
+#: ``crop = 0`` (auto): training windows about this many pixels wide.
+AUTO_CROP_PX = 160
+#: ``batch_size = 0`` (auto): a step sees this many whole images' worth of pixels.
+AUTO_BATCH_IMAGES = 8
+
+
+def resolve_batch(cfg: TrainConfig, width: int) -> TrainConfig:
+    """``cfg`` with ``crop`` and ``batch_size`` resolved for training images ``width`` pixels wide.
+
+    ``crop = 0``: ``min(1, AUTO_CROP_PX / width)`` (0.5 for 320-px images, 1 for the 160-px demo);
+    ``batch_size = 0``: ``round(AUTO_BATCH_IMAGES / crop²)`` (32 crops of half the side, or 8 whole
+    images: the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
+    whole images in the same 30 minutes (docs/RESULTS.md, "E-SCRNet in 30 minutes").
+    """
+    crop = cfg.crop or min(1.0, AUTO_CROP_PX / float(width))
+    batch = cfg.batch_size or max(1, int(round(AUTO_BATCH_IMAGES / crop**2)))
+    return dataclasses.replace(cfg, crop=crop, batch_size=batch)
+
+
 def resolve_precision(precision: str) -> str:
     """``"bf16"`` or ``"fp32"``: ``"auto"`` is bf16 only where the CPU computes it natively
     (AVX512-BF16 or AMX); elsewhere bf16 is emulated and slower than fp32 (measured on an AVX2
@@ -604,6 +624,11 @@ def run_train(cfg: TrainConfig) -> Path:
         cfg = dataclasses.replace(cfg, downscale=ds)
         log.info("downscale: %d (auto: images about 320 px wide%s)", ds, ", the checkpoint's" if src_tc else "")
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
+    if not (cfg.crop and cfg.batch_size):
+        auto = cfg
+        cfg = resolve_batch(cfg, frames[0].rgb.shape[1])
+        log.info("batch: %d %s a step%s", cfg.batch_size, "whole images" if cfg.crop >= 1.0 else
+                 f"crops of {cfg.crop:.2f} × the side", " (auto)" if not (auto.crop or auto.batch_size) else "")
     src = resume_ckpt or init_ckpt
     center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
     views = [frame_targets(f, center) for f in frames]
@@ -827,7 +852,8 @@ def register_cli(subparsers) -> None:
     t.add_argument("--lam", type=float, default=d.lam, help="NIG evidence regulariser λ")
     t.add_argument("--steps", type=int, default=d.steps)
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
-    t.add_argument("--batch-size", type=int, default=d.batch_size)
+    t.add_argument("--batch-size", type=int, default=d.batch_size,
+                   help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")
     t.add_argument("--lr", type=float, default=d.lr)
     t.add_argument("--width", type=int, default=d.width)
     t.add_argument("--init", metavar="CKPT", help="finetune from this run/checkpoint")
@@ -841,7 +867,8 @@ def register_cli(subparsers) -> None:
     t.add_argument("--aug-shift", type=float, default=d.aug_shift,
                    help="max translation, fraction of the image size (default %(default)s)")
     t.add_argument("--crop", type=float, default=d.crop,
-                   help="train on random crops of this fraction of the image side (default %(default)s: whole images)")
+                   help="train on random crops of this fraction of the image side (1: whole images; default 0: auto, "
+                   "windows about 160 px wide)")
     t.add_argument("--max-color-var", type=float, default=d.max_color_var)
     t.add_argument("--max-depth-var", type=float, default=d.max_depth_var)
     t.add_argument("--min-opacity", type=float, default=d.min_opacity)

@@ -136,9 +136,23 @@ def test_crops_are_random_windows_of_the_image():
     assert full[0].shape == (3, 48, 64)
     tiny = SCRDataset([_pixel_view()], TrainConfig(scene="", crop=0.05)).item(0, rng)
     assert tiny[0].shape == (3, 8, 8)  # at least one output cell
-    for bad in (0.0, 1.5, -0.5):
+    for bad in (1.5, -0.5):
         with pytest.raises(ValueError, match="crop"):
             TrainConfig(scene="", crop=bad)
+
+
+def test_auto_crop_and_batch_follow_the_image_width():
+    from fastunc.scr_train import resolve_batch
+
+    auto = TrainConfig(scene="")
+    assert (auto.crop, auto.batch_size) == (0.0, 0)
+    got = {w: (c.crop, c.batch_size) for w in (640, 320, 160, 64) for c in [resolve_batch(auto, w)]}
+    assert got == {640: (0.25, 128), 320: (0.5, 32), 160: (1.0, 8), 64: (1.0, 8)}  # 8 whole images' pixels
+    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, crop=1.0), 320)) == (1.0, 8)
+    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, batch_size=5), 320)) == (0.5, 5)
+    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, crop=0.7, batch_size=3), 320)) == (0.7, 3)
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(scene="", batch_size=-1)
 
 
 def test_shift_augmentation_translates_the_image():
@@ -382,8 +396,10 @@ def test_learning_curve_is_logged(trained):
 
 def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
     cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "budget"), steps=100_000, minutes=0.03, seed=0,
-                      **{**TINY, "log_every": 1})
+                      **{**TINY, "log_every": 1, "crop": 0.5, "batch_size": 0})  # and on crops, batch auto
     run_train(cfg)
+    ran = json.loads((tmp_path / "budget" / "config.json").read_text())
+    assert (ran["crop"], ran["batch_size"]) == (0.5, 32)  # the run records what it resolved
     hist = [json.loads(line) for line in (tmp_path / "budget" / "history.jsonl").read_text().splitlines()]
     ckpt = torch.load(tmp_path / "budget" / "checkpoint.pt", weights_only=False)
     assert 1 <= ckpt["step"] < 100_000 and not ckpt["final"]
