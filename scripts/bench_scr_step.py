@@ -1,11 +1,13 @@
 #!/usr/bin/env python
-"""E-SCRNet training-step speed: fp32 vs bf16 autocast, channels-last vs contiguous, torch.compile.
+"""E-SCRNet training-step speed: fp32 vs bf16 autocast, channels-last vs contiguous, torch.compile, crops.
 
 One process, the same batches, the same net shape, side by side (compare only within a run: the
 hosts differ from session to session). Each variant is timed over ``--steps`` optimiser steps
 after ``--warmup`` untimed ones (torch.compile's start-up is reported separately); the step is
 forward + NIG loss + backward + Adam, as in ``fastunc scr train``; batch preparation (decode,
-augmentation) is timed on its own.
+augmentation) is timed on its own. The crop row trains on random windows of half the side with 4× the
+batch (the default at 320 px: the same pixels a step from 4× as many views); its ``images_per_s``
+counts whole images' worth of pixels.
 
     python scripts/bench_scr_step.py [--scene PATH] [--downscale D] [--json out/bench_scr_step.json]
 
@@ -30,11 +32,12 @@ from fastunc.scr_net import NetConfig, SCRNet
 from fastunc.scr_train import SCRDataset, TrainConfig, frame_targets, load_frames, resolve_precision
 
 REDKITCHEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
-VARIANTS = (  # name, channels_last, bf16, compile
-    ("fp32, channels-last (default)", True, False, False),
-    ("fp32, contiguous", False, False, False),
-    ("bf16 autocast, channels-last", True, True, False),
-    ("fp32, channels-last, torch.compile", True, False, True),
+VARIANTS = (  # name, channels_last, bf16, compile, crop (side fraction; the batch grows by 1 / crop²)
+    ("fp32, channels-last, whole images", True, False, False, 1.0),
+    ("fp32, contiguous, whole images", False, False, False, 1.0),
+    ("bf16 autocast, channels-last, whole images", True, True, False, 1.0),
+    ("fp32, channels-last, torch.compile, whole images", True, False, True, 1.0),
+    ("fp32, channels-last, crops of half the side, 4x the batch", True, False, False, 0.5),
 )
 
 
@@ -46,7 +49,8 @@ def time_variant(ds: SCRDataset, rng, *, channels_last: bool, bf16: bool, compil
         net = net.to(memory_format=torch.channels_last)
     fwd = torch.compile(net) if compile_ else net
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-    batches = [ds.sample(rng.integers(0, len(ds), batch_size), rng) for _ in range(2)]
+    n = max(1, int(round(batch_size / ds.cfg.crop**2)))  # crops: the same pixels a step
+    batches = [ds.sample(rng.integers(0, len(ds), n), rng) for _ in range(2)]
     if not channels_last:
         for b in batches:
             b["image_B3HW"] = b["image_B3HW"].contiguous()
@@ -95,7 +99,9 @@ def main(argv=None) -> int:
     ds_factor = args.downscale or auto_downscale(scene, "train")
     frames = load_frames(scene, "train", 4, ds_factor)
     center = np.mean(scene_bounds(frames), axis=0)
-    ds = SCRDataset([frame_targets(f, center) for f in frames], TrainConfig(scene=scene))
+    targets = [frame_targets(f, center) for f in frames]
+    datasets = {c: SCRDataset(targets, TrainConfig(scene=scene, crop=c)) for c in {v[4] for v in VARIANTS}}
+    ds = datasets[1.0]
     rng = np.random.default_rng(0)
     t = time.perf_counter()
     for _ in range(10):
@@ -104,8 +110,8 @@ def main(argv=None) -> int:
     picks = range(len(VARIANTS)) if args.variants == "all" else [int(i) for i in args.variants.split(",")]
     rows = []
     for i in picks:
-        name, cl, bf16, comp = VARIANTS[i]
-        r = time_variant(ds, rng, channels_last=cl, bf16=bf16, compile_=comp, steps=args.steps, warmup=args.warmup,
+        name, cl, bf16, comp, crop = VARIANTS[i]
+        r = time_variant(datasets[crop], rng, channels_last=cl, bf16=bf16, compile_=comp, steps=args.steps, warmup=args.warmup,
                          batch_size=args.batch_size)
         rows.append({"variant": name, **r})
         print(f"{name}: {r['step_s'] * 1e3:.0f} ms/step, {r['images_per_s']:.1f} images/s (first step "
