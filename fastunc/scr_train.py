@@ -626,6 +626,10 @@ def run_train(cfg: TrainConfig) -> Path:
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
     if not (cfg.crop and cfg.batch_size):
         auto = cfg
+        if resume_ckpt is not None:  # a resumed run keeps what it started with (no crop key: whole images)
+            tc = resume_ckpt.get("train_config") or {}
+            cfg = dataclasses.replace(cfg, crop=cfg.crop or float(tc.get("crop") or 1.0),
+                                      batch_size=cfg.batch_size or int(tc.get("batch_size") or 0))
         cfg = resolve_batch(cfg, frames[0].rgb.shape[1])
         log.info("batch: %d %s a step%s", cfg.batch_size, "whole images" if cfg.crop >= 1.0 else
                  f"crops of {cfg.crop:.2f} × the side", " (auto)" if not (auto.crop or auto.batch_size) else "")

@@ -410,6 +410,23 @@ def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
     assert [p["step"] for p in pts] == [0, ckpt["step"]]  # the curve ends where the net stopped
 
 
+def test_resume_keeps_the_batch_the_run_started_with(demo, tmp_path):
+    run = tmp_path / "r"
+    cfg = TrainConfig(scene=str(demo), out=str(run), steps=4, seed=0, eval_split="",
+                      **{**TINY, "crop": 0.5, "batch_size": 3})
+    run_train(cfg)
+    run_train(replace(cfg, steps=6, crop=0.0, batch_size=0, resume=True))  # resumed with the options left on auto
+    ran = json.loads((run / "config.json").read_text())
+    assert (ran["crop"], ran["batch_size"]) == (0.5, 3)  # the run's own, not auto's (1.0, 8) at 64 px
+    # an older run: its checkpoint records no crop (it trained on whole images)
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    del ck["train_config"]["crop"]
+    torch.save(ck, run / "checkpoint.pt")
+    run_train(replace(cfg, steps=8, crop=0.0, batch_size=0, resume=True))
+    ran = json.loads((run / "config.json").read_text())
+    assert (ran["crop"], ran["batch_size"]) == (1.0, 3)
+
+
 def test_l1_warmup_loss_is_the_l1_loss_on_gamma():
     from fastunc.evidential import evidential_loss, l1_loss
     from fastunc.scr_train import _loss_and_error
