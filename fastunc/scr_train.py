@@ -555,16 +555,16 @@ AUTO_CROP_PX = 160
 AUTO_BATCH_IMAGES = 8
 
 
-def resolve_batch(cfg: TrainConfig, width: int) -> TrainConfig:
+def resolve_batch(cfg: TrainConfig, width: int, images: int = AUTO_BATCH_IMAGES) -> TrainConfig:
     """``cfg`` with ``crop`` and ``batch_size`` resolved for training images ``width`` pixels wide.
 
     ``crop = 0``: ``min(1, AUTO_CROP_PX / width)`` (0.5 for 320-px images, 1 for the 160-px demo);
-    ``batch_size = 0``: ``round(AUTO_BATCH_IMAGES / crop²)`` (32 crops of half the side, or 8 whole
-    images: the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
+    ``batch_size = 0``: ``round(images / crop²)`` (with the default 8: 32 crops of half the side, or 8
+    whole images — the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
     whole images in the same 30 minutes (docs/RESULTS.md, "E-SCRNet in 30 minutes").
     """
     crop = cfg.crop or min(1.0, AUTO_CROP_PX / float(width))
-    batch = cfg.batch_size or max(1, int(round(AUTO_BATCH_IMAGES / crop**2)))
+    batch = cfg.batch_size or max(1, int(round(images / crop**2)))
     return dataclasses.replace(cfg, crop=crop, batch_size=batch)
 
 
@@ -624,15 +624,13 @@ def run_train(cfg: TrainConfig) -> Path:
         cfg = dataclasses.replace(cfg, downscale=ds)
         log.info("downscale: %d (auto: images about 320 px wide%s)", ds, ", the checkpoint's" if src_tc else "")
     frames = load_frames(cfg.scene, cfg.split, cfg.every, cfg.downscale)
-    if not (cfg.crop and cfg.batch_size):
-        auto = cfg
-        if resume_ckpt is not None:  # a resumed run keeps what it started with (no crop key: whole images)
-            tc = resume_ckpt.get("train_config") or {}
-            cfg = dataclasses.replace(cfg, crop=cfg.crop or float(tc.get("crop") or 1.0),
-                                      batch_size=cfg.batch_size or int(tc.get("batch_size") or 0))
-        cfg = resolve_batch(cfg, frames[0].rgb.shape[1])
-        log.info("batch: %d %s a step%s", cfg.batch_size, "whole images" if cfg.crop >= 1.0 else
-                 f"crops of {cfg.crop:.2f} × the side", " (auto)" if not (auto.crop or auto.batch_size) else "")
+    if resume_ckpt is not None:  # a resumed run keeps what it started with (no crop key: whole images)
+        tc = resume_ckpt.get("train_config") or {}
+        cfg = dataclasses.replace(cfg, crop=cfg.crop or float(tc.get("crop") or 1.0),
+                                  batch_size=cfg.batch_size or int(tc.get("batch_size") or 0))
+    cfg = resolve_batch(cfg, frames[0].rgb.shape[1])
+    log.info("batch: %d %s a step", cfg.batch_size,
+             "whole images" if cfg.crop >= 1.0 else f"crops of {cfg.crop:.2f} × the side")
     src = resume_ckpt or init_ckpt
     center = np.asarray(src["center"], np.float64) if src else np.mean(scene_bounds(frames), axis=0)
     views = [frame_targets(f, center) for f in frames]

@@ -29,7 +29,7 @@ from fastunc.bench import machine_info
 from fastunc.evidential import evidential_loss
 from fastunc.scene import scene_bounds
 from fastunc.scr_net import NetConfig, SCRNet
-from fastunc.scr_train import SCRDataset, TrainConfig, frame_targets, load_frames, resolve_precision
+from fastunc.scr_train import SCRDataset, TrainConfig, frame_targets, load_frames, resolve_batch, resolve_precision
 
 REDKITCHEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
 VARIANTS = (  # name, channels_last, bf16, compile, crop (side fraction; the batch grows by 1 / crop²)
@@ -49,8 +49,7 @@ def time_variant(ds: SCRDataset, rng, *, channels_last: bool, bf16: bool, compil
         net = net.to(memory_format=torch.channels_last)
     fwd = torch.compile(net) if compile_ else net
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-    n = max(1, int(round(batch_size / ds.cfg.crop**2)))  # crops: the same pixels a step
-    batches = [ds.sample(rng.integers(0, len(ds), n), rng) for _ in range(2)]
+    batches = [ds.sample(rng.integers(0, len(ds), ds.cfg.batch_size), rng) for _ in range(2)]
     if not channels_last:
         for b in batches:
             b["image_B3HW"] = b["image_B3HW"].contiguous()
@@ -100,7 +99,9 @@ def main(argv=None) -> int:
     frames = load_frames(scene, "train", 4, ds_factor)
     center = np.mean(scene_bounds(frames), axis=0)
     targets = [frame_targets(f, center) for f in frames]
-    datasets = {c: SCRDataset(targets, TrainConfig(scene=scene, crop=c)) for c in {v[4] for v in VARIANTS}}
+    # crops: the same pixels a step as --batch-size whole images (resolve_batch, as `fastunc scr train`)
+    datasets = {c: SCRDataset(targets, resolve_batch(TrainConfig(scene=scene, crop=c), frames[0].rgb.shape[1],
+                                                     images=args.batch_size)) for c in {v[4] for v in VARIANTS}}
     ds = datasets[1.0]
     rng = np.random.default_rng(0)
     t = time.perf_counter()

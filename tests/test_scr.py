@@ -148,9 +148,13 @@ def test_auto_crop_and_batch_follow_the_image_width():
     assert (auto.crop, auto.batch_size) == (0.0, 0)
     got = {w: (c.crop, c.batch_size) for w in (640, 320, 160, 64) for c in [resolve_batch(auto, w)]}
     assert got == {640: (0.25, 128), 320: (0.5, 32), 160: (1.0, 8), 64: (1.0, 8)}  # 8 whole images' pixels
-    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, crop=1.0), 320)) == (1.0, 8)
-    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, batch_size=5), 320)) == (0.5, 5)
-    assert (lambda c: (c.crop, c.batch_size))(resolve_batch(replace(auto, crop=0.7, batch_size=3), 320)) == (0.7, 3)
+    def resolved(**given):
+        c = resolve_batch(replace(auto, **given), 320)
+        return c.crop, c.batch_size
+
+    assert resolved(crop=1.0) == (1.0, 8)
+    assert resolved(batch_size=5) == (0.5, 5)
+    assert resolved(crop=0.7, batch_size=3) == (0.7, 3)
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(scene="", batch_size=-1)
 
