@@ -67,15 +67,17 @@ def _say(msg: str) -> None:
 
 
 def arm_config(base: str, base_tc: dict, arm: str, seed: int, steps: int, lr: float, selection: Path,
-               out: Path, threads: int, view_geometry: str = "") -> TrainConfig:
+               out: Path, threads: int, view_geometry: str = "", real_fraction: float = -1.0) -> TrainConfig:
     """The finetuning of ``base`` for one arm and seed: the base's own settings (scene, frames,
     downscale, loss, augmentation, pixel thresholds) with the pipeline's finetuning changes;
-    ``view_geometry`` ("" = the base's) sets where the views arm takes its scene coordinates."""
+    ``view_geometry`` ("" = the base's) sets where the views arm takes its scene coordinates and
+    ``real_fraction`` (< 0 = the base's) the views arm's share of real frames per batch."""
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     tc = TrainConfig(**{k: v for k, v in base_tc.items() if k in names})
     return dataclasses.replace(tc, out=str(out), init=str(base), extra=[str(selection)] if arm == "views" else [],
                                steps=steps, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False,
-                               minutes=0.0, view_geometry=view_geometry or tc.view_geometry)
+                               minutes=0.0, view_geometry=view_geometry or tc.view_geometry,
+                               real_fraction=tc.real_fraction if real_fraction < 0 else real_fraction)
 
 
 def summarize(base: dict, arms: dict[str, list[dict]]) -> dict:
@@ -102,7 +104,8 @@ def results_markdown(res: dict) -> str:
            f"Base `{info['base']}` (step {info['base_step']}, every {info['every']}th training frame = "
            f"{info['n_real']} frames, downscale {info['downscale']}); both arms finetune it {info['steps']} steps at "
            f"lr {info['lr']:g} with the same seed; the views arm adds {info['n_selected']} selected views of "
-           f"`{info['render']}` (k = {info['k']}; scene coordinates from {info.get('view_geometry', 'tsdf')}). "
+           f"`{info['render']}` (k = {info['k']}; scene coordinates from {info.get('view_geometry', 'tsdf')}; "
+           f"real share of a batch {info.get('real_fraction', 0.5):g}). "
            f"{info['n_queries']} test queries, confident 60 % of the "
            "correspondences, RANSAC-PnP.", "", head, "|" + " --- |" * (len(SHOWN) + 2)]
     out.append("| base (no finetuning) | 1 | " + " | ".join(f"{res['base'][k]:.{d}f}" for k, _, d, _ in SHOWN) + " |")
@@ -143,10 +146,14 @@ def main(argv=None) -> int:
     ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
     ap.add_argument("--view-geometry", choices=("tsdf", "render"), default="",
                     help="scene coordinates of the views arm's rendered views (default: the base's setting, tsdf)")
+    ap.add_argument("--real-fraction", type=float, default=-1.0,
+                    help="share of real frames in each views-arm batch (default: the base's setting, 0.5)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0:
         ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0")
+    if args.real_fraction > 1:
+        ap.error(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
         if not path.exists():
             ap.error(f"{flag} {path}: not found")
@@ -172,13 +179,15 @@ def main(argv=None) -> int:
     results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
                         "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
                         "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
-                        "steps": args.steps, "lr": args.lr, "view_geometry": args.view_geometry or base_tc.get("view_geometry", "tsdf"), "n_queries": int(base.get("n_queries", 0))},
+                        "steps": args.steps, "lr": args.lr, "view_geometry": args.view_geometry or base_tc.get("view_geometry", "tsdf"),
+                        "real_fraction": base_tc.get("real_fraction", 0.5) if args.real_fraction < 0 else args.real_fraction,
+                        "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves = {}
     for seed in range(args.seeds):
         for arm in ARMS:
             tc = arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
-                            out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry)
+                            out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry, args.real_fraction)
             train_once(tc, f"{arm}-s{seed}")
             results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
