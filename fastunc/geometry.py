@@ -32,6 +32,7 @@ __all__ = [
     "project",
     "transform_points",
     "invert_pose",
+    "depth_residuals",
     "rigid_fit",
     "rigid_fit_batched",
     "scale_intrinsics",
@@ -232,6 +233,50 @@ def invert_pose(T) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
     out[..., 3, 3] = 1.0
     return out
+
+
+def depth_residuals(depth_a, K_a, c2w_a, depth_b, K_b, c2w_b, *, max_px: float = 1.5,
+                    max_abs: float = 0.2) -> np.ndarray:
+    """Cross-view depth agreement: frame A's depth points, projected into frame B, minus B's own depth.
+
+    Every valid pixel ``p`` of A is back-projected with ``K_a`` / ``c2w_a`` and projected into B's
+    nearest pixel ``q``; the residual is A's z-depth in B's camera minus B's measured z-depth at ``q``.
+    It is kept only where both frames see the same surface: B's point at ``q``, projected back into A,
+    lands within ``max_px`` pixels of ``p`` (a forward-backward check: a point of A hidden behind
+    another surface in B fails it), and ``|residual| <= max_abs`` (m).  With exact poses and depths the
+    residuals are 0 up to the pixel quantisation; pose and depth errors show as their spread (and, along
+    B's optical axis, as a signed offset).
+
+    Args:
+        depth_a, depth_b: [H, W] z-depth (m), ``<= 0`` invalid.
+        K_a, K_b: [3, 3] intrinsics; c2w_a, c2w_b: [4, 4] camera-to-world (OpenCV axes).
+
+    Returns:
+        [N] float64 signed residuals (m), N = the pixels of A seen on B's same surface.
+    """
+    depth_b = np.asarray(depth_b)
+    Ha, Wa = np.asarray(depth_a).shape
+    H, W = depth_b.shape
+    pts = backproject(depth_a, K_a, c2w_a).reshape(-1, 3).astype(np.float64)
+    src = np.flatnonzero(np.isfinite(pts[:, 2]))
+    uv, z = project(pts[src], K_b, c2w_b)
+    ok = np.isfinite(uv).all(axis=1) & (z > 0)
+    u = np.floor(np.where(ok, uv[:, 0], -1)).astype(np.int64)
+    v = np.floor(np.where(ok, uv[:, 1], -1)).astype(np.int64)
+    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    src, z, u, v = src[ok], z[ok], u[ok], v[ok]
+    zb = depth_b[v, u].astype(np.float64)
+    seen = zb > 0
+    src, z, u, v, zb = src[seen], z[seen], u[seen], v[seen], zb[seen]
+    # B's own point at q, back into A: where does it land?
+    Kb = np.asarray(K_b, dtype=np.float64)
+    qb = np.stack([(u + 0.5 - Kb[0, 2]) / Kb[0, 0] * zb, (v + 0.5 - Kb[1, 2]) / Kb[1, 1] * zb, zb], -1)
+    back, _ = project(transform_points(c2w_b, qb), K_a, c2w_a)
+    pa = np.stack([src % Wa + 0.5, src // Wa + 0.5], -1)
+    r = z - zb
+    keep = np.isfinite(back).all(axis=1) & (np.linalg.norm(np.nan_to_num(back, nan=1e9) - pa, axis=1) <= max_px)
+    keep &= np.abs(r) <= max_abs
+    return r[keep]
 
 
 def rigid_fit_batched(src_BN3, dst_BN3, weights_BN=None, *, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:

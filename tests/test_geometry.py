@@ -281,3 +281,51 @@ def test_rigid_fit_batched_matches_single_fits_and_flags_degenerate():
     assert T.shape == (7, 4, 4) and ok.shape == (7,)
     assert list(ok) == [True, True, False, True, True, True, True]
     np.testing.assert_allclose(T[ok], Ts[ok], atol=1e-9)
+
+
+def _plane_and_pillar_depth(cx: float, Kp, hw, wall_z=2.0, pillar_z=1.85, pillar_x=(0.2, 0.4)):
+    """z-depth of a camera at (cx, 0, 0) looking along world +z: a wall at ``wall_z`` and, in front of
+    it, a pillar (a plane patch at ``pillar_z`` spanning ``pillar_x`` in world x)."""
+    Hh, Ww = hw
+    u = np.arange(Ww) + 0.5
+    x_dir = (u - Kp[0, 2]) / Kp[0, 0]  # world-x offset per metre of depth
+    xp = cx + x_dir * pillar_z
+    row = np.where((xp >= pillar_x[0]) & (xp <= pillar_x[1]), pillar_z, wall_z)
+    return np.tile(row, (Hh, 1)).astype(np.float32)
+
+
+def test_depth_residuals_exact_views_agree_and_occlusions_are_left_out():
+    Kp = np.array([[120.0, 0.0, 64.0], [0.0, 120.0, 24.0], [0.0, 0.0, 1.0]])
+    hw = (48, 128)
+    A, B = np.eye(4), np.eye(4)
+    B[0, 3] = 0.6
+    da, db = _plane_and_pillar_depth(0.0, Kp, hw), _plane_and_pillar_depth(0.6, Kp, hw)
+    r = g.depth_residuals(da, Kp, A, db, Kp, B)
+    assert r.size > 0.5 * da.size  # most of A's wall is seen by B
+    exact = np.abs(r) < 1e-6
+    # all exact but the pixels that straddle the pillar's two vertical edges in B (nearest pixel:
+    # the residual is the step, 15 cm): at most two per edge and image row
+    assert (~exact).sum() <= 4 * hw[0]
+    np.testing.assert_allclose(np.abs(r[~exact]), 0.15, atol=1e-6)
+    # Without the forward-backward check, wall points of A hidden behind the pillar in B are
+    # compared with the pillar: residuals of +15 cm (inside max_abs), a band of them.
+    r_all = g.depth_residuals(da, Kp, A, db, Kp, B, max_px=np.inf)
+    hidden = r_all.size - r.size
+    assert hidden >= hw[0] and np.sum(np.isclose(r_all, 0.15, atol=1e-6)) >= hidden
+    # ... and beyond max_abs they are dropped too (with the edge pixels).
+    assert g.depth_residuals(da, Kp, A, db, Kp, B, max_px=np.inf, max_abs=0.1).size == exact.sum()
+
+
+def test_depth_residuals_show_a_pose_error_along_the_optical_axis():
+    Kp = np.array([[120.0, 0.0, 64.0], [0.0, 120.0, 24.0], [0.0, 0.0, 1.0]])
+    hw = (48, 128)
+    A, B = np.eye(4), np.eye(4)
+    B[0, 3] = 0.6
+    da, db = _plane_and_pillar_depth(0.0, Kp, hw), _plane_and_pillar_depth(0.6, Kp, hw)
+    B_wrong = B.copy()
+    B_wrong[2, 3] = 0.03  # B believed 3 cm further forward than it was
+    r = g.depth_residuals(da, Kp, A, db, Kp, B_wrong, max_px=3.0)
+    assert r.size > 0.3 * da.size
+    assert abs(np.median(r) + 0.03) < 1e-6  # A's surface is 3 cm closer to where B is believed to be
+    with pytest.raises(Exception):
+        g.depth_residuals(np.zeros(5), Kp, A, db, Kp, B)

@@ -62,3 +62,11 @@ def test_one_seed_is_never_called_a_clear_difference():
            "base": _s(8.0, 20.0), "arms": {"control": [_s(7.0, 30.0)], "views": [_s(6.0, 40.0)]}, "summary": s}
     row = next(line for line in vvc.results_markdown(res).splitlines() if "views − control" in line)
     assert "views better" not in row and row.count("within 2 std") == 5
+
+
+def test_arm_config_real_fraction_only_on_request(tmp_path):
+    base_tc = {"scene": "S", "out": "base", "every": 4, "downscale": 2, "real_fraction": 0.5, "extra": []}
+    sel = tmp_path / "selection.json"
+    assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1).real_fraction == 0.5
+    assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1,
+                          real_fraction=0.75).real_fraction == 0.75
