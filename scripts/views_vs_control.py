@@ -141,6 +141,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--scene", help="scene folder (default: the base run's)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 (default 3)")
+    ap.add_argument("--seed-from", type=int, default=0,
+                    help="first seed this run trains; earlier seeds are included only if both their arms are "
+                         "complete (lets several processes share one --out: e.g. --seeds 2 --seed-from 1 beside "
+                         "--seeds 3 --seed-from 2, then a plain --seeds 3 to gather; default 0)")
     ap.add_argument("--steps", type=int, default=1000, help="finetuning steps of each arm (default 1000)")
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of each arm (default 5e-4)")
     ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
@@ -150,8 +154,8 @@ def main(argv=None) -> int:
                     help="share of real frames in each views-arm batch (default: the base's setting, 0.5)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
     args = ap.parse_args(argv)
-    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0:
-        ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0")
+    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0 or not 0 <= args.seed_from < args.seeds:
+        ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0, 0 <= --seed-from < --seeds")
     if args.real_fraction > 1:
         ap.error(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
@@ -185,9 +189,13 @@ def main(argv=None) -> int:
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves = {}
     for seed in range(args.seeds):
-        for arm in ARMS:
-            tc = arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
-                            out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry, args.real_fraction)
+        tcs = {arm: arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
+                               out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry, args.real_fraction)
+               for arm in ARMS}
+        if seed < args.seed_from and not all((Path(tc.out) / "done.json").is_file() for tc in tcs.values()):
+            _say(f"seed {seed}: left out (below --seed-from {args.seed_from} and not complete)")
+            continue
+        for arm, tc in tcs.items():
             train_once(tc, f"{arm}-s{seed}")
             results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)

@@ -70,3 +70,12 @@ def test_arm_config_real_fraction_only_on_request(tmp_path):
     assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1).real_fraction == 0.5
     assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1,
                           real_fraction=0.75).real_fraction == 0.75
+
+
+@pytest.mark.parametrize("flags", [["--seeds", "2", "--seed-from", "2"], ["--seeds", "2", "--seed-from", "-1"]])
+def test_seed_from_must_name_a_seed_of_the_run(tmp_path, flags, capsys):
+    base, render = tmp_path / "base", tmp_path / "render"
+    base.mkdir(), render.mkdir()
+    with pytest.raises(SystemExit):
+        vvc.main(["--base", str(base), "--render", str(render), "--out", str(tmp_path / "o"), *flags])
+    assert "--seed-from" in capsys.readouterr().err
