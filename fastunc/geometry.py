@@ -269,9 +269,7 @@ def depth_residuals(depth_a, K_a, c2w_a, depth_b, K_b, c2w_b, *, max_px: float =
     seen = zb > 0
     src, z, u, v, zb = src[seen], z[seen], u[seen], v[seen], zb[seen]
     # B's own point at q, back into A: where does it land?
-    Kb = np.asarray(K_b, dtype=np.float64)
-    qb = np.stack([(u + 0.5 - Kb[0, 2]) / Kb[0, 0] * zb, (v + 0.5 - Kb[1, 2]) / Kb[1, 1] * zb, zb], -1)
-    back, _ = project(transform_points(c2w_b, qb), K_a, c2w_a)
+    back, _ = project(backproject(depth_b, K_b, c2w_b)[v, u].astype(np.float64), K_a, c2w_a)
     pa = np.stack([src % Wa + 0.5, src // Wa + 0.5], -1)
     r = z - zb
     keep = np.isfinite(back).all(axis=1) & (np.linalg.norm(np.nan_to_num(back, nan=1e9) - pa, axis=1) <= max_px)

@@ -91,16 +91,12 @@ def edge_alignment(rgb, depth, *, max_shift: int = 8, jump: float = 0.08) -> dic
     d = np.asarray(depth, dtype=np.float32)
     v = d > 0
     near = np.zeros_like(v)
-    for axis in (0, 1):
-        a, b = (d[:-1], d[1:]) if axis == 0 else (d[:, :-1], d[:, 1:])
-        va, vb = (v[:-1], v[1:]) if axis == 0 else (v[:, :-1], v[:, 1:])
-        j = (np.abs(b - a) > jump) & va & vb
-        if axis == 0:
-            near[:-1] |= j & (a < b)
-            near[1:] |= j & (b < a)
-        else:
-            near[:, :-1] |= j & (a < b)
-            near[:, 1:] |= j & (b < a)
+    for first, second in (((slice(None, -1),), (slice(1, None),)),  # vertical neighbours
+                          ((slice(None), slice(None, -1)), (slice(None), slice(1, None)))):  # horizontal
+        a, b = d[first], d[second]
+        j = (np.abs(b - a) > jump) & v[first] & v[second]
+        near[first] |= j & (a < b)
+        near[second] |= j & (b < a)
     ys, xs = np.nonzero(near)
     if not xs.size:
         return {"shift": [0, 0], "dist_px": float("nan"), "dist0_px": float("nan"), "edges": 0}

@@ -294,12 +294,18 @@ def _plane_and_pillar_depth(cx: float, Kp, hw, wall_z=2.0, pillar_z=1.85, pillar
     return np.tile(row, (Hh, 1)).astype(np.float32)
 
 
-def test_depth_residuals_exact_views_agree_and_occlusions_are_left_out():
+def _wall_and_pillar_pair():
+    """Two cameras 0.6 m apart along world x, both looking along +z at the wall and pillar:
+    ``(K, (H, W), c2w_a, c2w_b, depth_a, depth_b)``."""
     Kp = np.array([[120.0, 0.0, 64.0], [0.0, 120.0, 24.0], [0.0, 0.0, 1.0]])
     hw = (48, 128)
     A, B = np.eye(4), np.eye(4)
     B[0, 3] = 0.6
-    da, db = _plane_and_pillar_depth(0.0, Kp, hw), _plane_and_pillar_depth(0.6, Kp, hw)
+    return Kp, hw, A, B, _plane_and_pillar_depth(0.0, Kp, hw), _plane_and_pillar_depth(0.6, Kp, hw)
+
+
+def test_depth_residuals_exact_views_agree_and_occlusions_are_left_out():
+    Kp, hw, A, B, da, db = _wall_and_pillar_pair()
     r = g.depth_residuals(da, Kp, A, db, Kp, B)
     assert r.size > 0.5 * da.size  # most of A's wall is seen by B
     exact = np.abs(r) < 1e-6
@@ -317,11 +323,7 @@ def test_depth_residuals_exact_views_agree_and_occlusions_are_left_out():
 
 
 def test_depth_residuals_show_a_pose_error_along_the_optical_axis():
-    Kp = np.array([[120.0, 0.0, 64.0], [0.0, 120.0, 24.0], [0.0, 0.0, 1.0]])
-    hw = (48, 128)
-    A, B = np.eye(4), np.eye(4)
-    B[0, 3] = 0.6
-    da, db = _plane_and_pillar_depth(0.0, Kp, hw), _plane_and_pillar_depth(0.6, Kp, hw)
+    Kp, hw, A, B, da, db = _wall_and_pillar_pair()
     B_wrong = B.copy()
     B_wrong[2, 3] = 0.03  # B believed 3 cm further forward than it was
     r = g.depth_residuals(da, Kp, A, db, Kp, B_wrong, max_px=3.0)
