@@ -62,22 +62,28 @@ def curve_styles(curves: dict) -> dict[str, dict]:
     return styles
 
 
+VIEWS_INFO = ("view_geometry", "real_fraction", "max_color_var")  # the views arm's settings, recorded in results
+
+
 def _say(msg: str) -> None:
     print(f"[views-vs-control] {msg}", file=sys.stderr, flush=True)
 
 
 def arm_config(base: str, base_tc: dict, arm: str, seed: int, steps: int, lr: float, selection: Path,
-               out: Path, threads: int, view_geometry: str = "", real_fraction: float = -1.0) -> TrainConfig:
+               out: Path, threads: int, views: dict | None = None) -> TrainConfig:
     """The finetuning of ``base`` for one arm and seed: the base's own settings (scene, frames,
-    downscale, loss, augmentation, pixel thresholds) with the pipeline's finetuning changes;
-    ``view_geometry`` ("" = the base's) sets where the views arm takes its scene coordinates and
-    ``real_fraction`` (< 0 = the base's) the views arm's share of real frames per batch."""
+    downscale, loss, augmentation, pixel thresholds) with the pipeline's finetuning changes.
+    ``views`` changes TrainConfig fields of the views arm only (e.g. ``view_geometry``,
+    ``real_fraction``, ``max_color_var``); fields missing or None keep the base's."""
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     tc = TrainConfig(**{k: v for k, v in base_tc.items() if k in names})
-    return dataclasses.replace(tc, out=str(out), init=str(base), extra=[str(selection)] if arm == "views" else [],
-                               steps=steps, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False,
-                               minutes=0.0, view_geometry=view_geometry or tc.view_geometry,
-                               real_fraction=tc.real_fraction if real_fraction < 0 else real_fraction)
+    tc = dataclasses.replace(tc, out=str(out), init=str(base), extra=[str(selection)] if arm == "views" else [],
+                             steps=steps, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False, minutes=0.0)
+    changes = {k: v for k, v in (views or {}).items() if v is not None} if arm == "views" else {}
+    unknown = set(changes) - names
+    if unknown:
+        raise ValueError(f"views arm: not TrainConfig fields: {sorted(unknown)}")
+    return dataclasses.replace(tc, **changes)
 
 
 def summarize(base: dict, arms: dict[str, list[dict]]) -> dict:
@@ -105,7 +111,8 @@ def results_markdown(res: dict) -> str:
            f"{info['n_real']} frames, downscale {info['downscale']}); both arms finetune it {info['steps']} steps at "
            f"lr {info['lr']:g} with the same seed; the views arm adds {info['n_selected']} selected views of "
            f"`{info['render']}` (k = {info['k']}; scene coordinates from {info.get('view_geometry', 'tsdf')}; "
-           f"real share of a batch {info.get('real_fraction', 0.5):g}). "
+           f"real share of a batch {info.get('real_fraction', 0.5):g}; pixels with colour variance over "
+           f"{info.get('max_color_var', 0.02):g} ignored). "
            f"{info['n_queries']} test queries, confident 60 % of the "
            "correspondences, RANSAC-PnP.", "", head, "|" + " --- |" * (len(SHOWN) + 2)]
     out.append("| base (no finetuning) | 1 | " + " | ".join(f"{res['base'][k]:.{d}f}" for k, _, d, _ in SHOWN) + " |")
@@ -152,12 +159,19 @@ def main(argv=None) -> int:
                     help="scene coordinates of the views arm's rendered views (default: the base's setting, tsdf)")
     ap.add_argument("--real-fraction", type=float, default=-1.0,
                     help="share of real frames in each views-arm batch (default: the base's setting, 0.5)")
+    ap.add_argument("--max-color-var", type=float, default=None,
+                    help="views arm: ignore rendered pixels with colour variance over this (default: the base's "
+                         "setting, 0.02)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0 or not 0 <= args.seed_from < args.seeds:
         ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0, 0 <= --seed-from < --seeds")
     if args.real_fraction > 1:
         ap.error(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
+    if args.max_color_var is not None and args.max_color_var <= 0:
+        ap.error(f"--max-color-var must be > 0, got {args.max_color_var}")
+    views = {"view_geometry": args.view_geometry or None, "max_color_var": args.max_color_var,
+             "real_fraction": None if args.real_fraction < 0 else args.real_fraction}
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
         if not path.exists():
             ap.error(f"{flag} {path}: not found")
@@ -180,17 +194,17 @@ def main(argv=None) -> int:
     sel = read_json(selection)
     lc = LocalizeConfig(run=args.base, scene=base_tc["scene"], threads=args.threads)
     base = localize_once(lc, Path(args.base), "base", "confident")  # into BASE/localize-confident (as the tables)
+    views_tc = arm_config(args.base, base_tc, "views", 0, args.steps, args.lr, selection, out, args.threads, views)
     results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
                         "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
                         "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
-                        "steps": args.steps, "lr": args.lr, "view_geometry": args.view_geometry or base_tc.get("view_geometry", "tsdf"),
-                        "real_fraction": base_tc.get("real_fraction", 0.5) if args.real_fraction < 0 else args.real_fraction,
+                        "steps": args.steps, "lr": args.lr, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
                         "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves = {}
     for seed in range(args.seeds):
         tcs = {arm: arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
-                               out / "arms" / f"{arm}-s{seed}", args.threads, args.view_geometry, args.real_fraction)
+                               out / "arms" / f"{arm}-s{seed}", args.threads, views)
                for arm in ARMS}
         if seed < args.seed_from and not all((Path(tc.out) / "done.json").is_file() for tc in tcs.values()):
             _say(f"seed {seed}: left out (below --seed-from {args.seed_from} and not complete)")

@@ -24,8 +24,11 @@ def test_arms_differ_only_in_the_views(tmp_path):
     sel = tmp_path / "selection.json"
     c = vvc.arm_config("runs/base", base_tc, "control", 2, 1000, 5e-4, sel, tmp_path / "c", 1)
     v = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "v", 1)
-    r = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "r", 1, "render")
+    r = vvc.arm_config("runs/base", base_tc, "views", 2, 1000, 5e-4, sel, tmp_path / "r", 1, {"view_geometry": "render"})
+    rc = vvc.arm_config("runs/base", base_tc, "control", 2, 1000, 5e-4, sel, tmp_path / "rc", 1,
+                        {"view_geometry": "render", "max_color_var": 0.005})
     assert v.view_geometry == "tsdf" and r.view_geometry == "render"
+    assert (rc.view_geometry, rc.max_color_var) == (c.view_geometry, c.max_color_var)  # the control never changes
     assert v.extra == [str(sel)] and c.extra == []
     for tc in (c, v):  # the pipeline's finetuning of the base, the base's own data settings
         assert (tc.init, tc.steps, tc.lr, tc.seed, tc.l1_warmup, tc.every, tc.downscale, tc.aug_scale) == \
@@ -64,18 +67,26 @@ def test_one_seed_is_never_called_a_clear_difference():
     assert "views better" not in row and row.count("within 2 std") == 5
 
 
-def test_arm_config_real_fraction_only_on_request(tmp_path):
-    base_tc = {"scene": "S", "out": "base", "every": 4, "downscale": 2, "real_fraction": 0.5, "extra": []}
+def test_views_arm_settings_only_on_request(tmp_path):
+    base_tc = {"scene": "S", "out": "base", "every": 4, "downscale": 2, "real_fraction": 0.5, "max_color_var": 0.03,
+               "extra": []}
     sel = tmp_path / "selection.json"
-    assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1).real_fraction == 0.5
-    assert vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1,
-                          real_fraction=0.75).real_fraction == 0.75
+    plain = vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1,
+                           {"real_fraction": None, "max_color_var": None})
+    assert (plain.real_fraction, plain.max_color_var) == (0.5, 0.03)  # None keeps the base's
+    v = vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1,
+                       {"real_fraction": 0.75, "max_color_var": 0.005})
+    assert (v.real_fraction, v.max_color_var) == (0.75, 0.005)
+    with pytest.raises(ValueError, match="max_colour_var"):
+        vvc.arm_config("b", base_tc, "views", 0, 10, 1e-3, sel, tmp_path / "v", 1, {"max_colour_var": 0.01})
 
 
-@pytest.mark.parametrize("flags", [["--seeds", "2", "--seed-from", "2"], ["--seeds", "2", "--seed-from", "-1"]])
-def test_seed_from_must_name_a_seed_of_the_run(tmp_path, flags, capsys):
+@pytest.mark.parametrize("flags,named", [(["--seeds", "2", "--seed-from", "2"], "--seed-from"),
+                                         (["--seeds", "2", "--seed-from", "-1"], "--seed-from"),
+                                         (["--max-color-var", "0"], "--max-color-var")])
+def test_bad_arguments_are_named(tmp_path, flags, named, capsys):
     base, render = tmp_path / "base", tmp_path / "render"
     base.mkdir(), render.mkdir()
     with pytest.raises(SystemExit):
         vvc.main(["--base", str(base), "--render", str(render), "--out", str(tmp_path / "o"), *flags])
-    assert "--seed-from" in capsys.readouterr().err
+    assert named in capsys.readouterr().err
