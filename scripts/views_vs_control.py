@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.localize import LocalizeConfig
+from fastunc.localize import LocalizeConfig, summarize_errors
 from fastunc.plots import COLORS
 from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_curve
 from fastunc.select import SelectConfig, run_select
@@ -101,6 +101,53 @@ def summarize(base: dict, arms: dict[str, list[dict]]) -> dict:
                                  "mean": float(plateau.mean()) if plateau.size else float("nan")}}
 
 
+def segments(frames: dict[str, list[list[dict]]], n_segments: int) -> list[dict]:
+    """Where along the query sequence each arm wins: the queries (in their split's order) cut into
+    ``n_segments`` contiguous runs, each arm's accuracy, median and coordinate L1 per run, mean over seeds.
+
+    ``frames[arm][seed]`` is a localize report's ``frames`` list (``name``, ``t_err_m``, ``r_err_deg``,
+    ``coord_l1_m`` per query); every seed of every arm must hold the same queries in the same order.
+    Returns one dict per segment: ``first`` / ``last`` query name, ``n``, and per arm ``acc_5cm_5deg`` (%),
+    ``median_t_cm`` and ``mean_coord_l1_m``.
+    """
+    runs = [r for arm in ARMS for r in frames.get(arm, [])]
+    if not runs:
+        return []
+    names = [f["name"] for f in runs[0]]
+    if any([f["name"] for f in r] != names for r in runs):
+        raise ValueError("segments: the arms' localize reports hold different queries")
+    cuts = np.array_split(np.arange(len(names)), min(n_segments, len(names)))
+    out = []
+    for idx in cuts:
+        seg = {"first": names[idx[0]], "last": names[idx[-1]], "n": len(idx)}
+        for arm in ARMS:
+            per_seed = []
+            for r in frames.get(arm, []):
+                sub = [r[i] for i in idx]
+                s = summarize_errors(np.array([f["t_err_m"] for f in sub]), np.array([f["r_err_deg"] for f in sub]))
+                per_seed.append((s["acc_5cm_5deg"], s["median_t_cm"], float(np.nanmean([f["coord_l1_m"] for f in sub]))))
+            if per_seed:
+                m = np.mean(np.array(per_seed, np.float64), axis=0)
+                seg[arm] = {"acc_5cm_5deg": float(m[0]), "median_t_cm": float(m[1]), "mean_coord_l1_m": float(m[2])}
+        out.append(seg)
+    return out
+
+
+def segments_markdown(segs: list[dict]) -> list[str]:
+    """The per-segment table of :func:`segments` (markdown lines; empty without both arms)."""
+    if not segs or not all(arm in segs[0] for arm in ARMS):
+        return []
+    out = ["", "Along the query sequence (contiguous segments, mean over seeds):", "",
+           "| queries | n | % < 5 cm, 5° control | views | views − control | median (cm) control | views "
+           "| coord L1 (m) control | views |", "|" + " --- |" * 9]
+    for g in segs:
+        c, v = g["control"], g["views"]
+        out.append(f"| {g['first']} – {g['last']} | {g['n']} | {c['acc_5cm_5deg']:.1f} | {v['acc_5cm_5deg']:.1f} | "
+                   f"{v['acc_5cm_5deg'] - c['acc_5cm_5deg']:+.1f} | {c['median_t_cm']:.2f} | {v['median_t_cm']:.2f} | "
+                   f"{c['mean_coord_l1_m']:.3f} | {v['mean_coord_l1_m']:.3f} |")
+    return out
+
+
 def results_markdown(res: dict) -> str:
     """The comparison table (mean ± std over seeds, the base net's row, the per-seed differences)."""
     info, s = res["info"], res["summary"]
@@ -138,6 +185,7 @@ def results_markdown(res: dict) -> str:
     if p["per_seed"]:
         out += ["", f"Plateau check: the control's extra real-only steps moved the median by "
                     + ", ".join(f"{v:+.2f}" for v in p["per_seed"]) + " cm (per seed; near 0 = the base had converged)."]
+    out += segments_markdown(s.get("segments", []))
     return "\n".join(out) + "\n"
 
 
@@ -162,10 +210,13 @@ def main(argv=None) -> int:
     ap.add_argument("--max-color-var", type=float, default=None,
                     help="views arm: ignore rendered pixels with colour variance over this (default: the base's "
                          "setting, 0.02)")
+    ap.add_argument("--segments", type=int, default=5,
+                    help="cut the queries into this many contiguous runs for the per-segment table (default 5: the "
+                         "test blocks of a 500-query block split)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
     args = ap.parse_args(argv)
-    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.threads < 0 or not 0 <= args.seed_from < args.seeds:
-        ap.error("--seeds, --steps and -k must be >= 1, --threads >= 0, 0 <= --seed-from < --seeds")
+    if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.segments < 1 or args.threads < 0 or not 0 <= args.seed_from < args.seeds:
+        ap.error("--seeds, --steps, -k and --segments must be >= 1, --threads >= 0, 0 <= --seed-from < --seeds")
     if args.real_fraction > 1:
         ap.error(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
     if args.max_color_var is not None and args.max_color_var <= 0:
@@ -201,7 +252,7 @@ def main(argv=None) -> int:
                         "steps": args.steps, "lr": args.lr, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
                         "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
-    curves = {}
+    curves, frames = {}, {arm: [] for arm in ARMS}
     for seed in range(args.seeds):
         tcs = {arm: arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
                                out / "arms" / f"{arm}-s{seed}", args.threads, views)
@@ -213,7 +264,9 @@ def main(argv=None) -> int:
             train_once(tc, f"{arm}-s{seed}")
             results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
+            frames[arm].append(read_json(Path(tc.out) / "localize-confident" / "report.json")["frames"])
             results["summary"] = summarize(base, results["arms"])
+            results["summary"]["segments"] = segments(frames, args.segments)
             atomic_write_json(out / "results.json", results)
             atomic_write_text(out / "results.md", results_markdown(results))
     plot_curves(curves, out / "curves", f"views vs control: {Path(base_tc['scene']).name}", styles=curve_styles(curves))

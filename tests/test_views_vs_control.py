@@ -90,3 +90,24 @@ def test_bad_arguments_are_named(tmp_path, flags, named, capsys):
     with pytest.raises(SystemExit):
         vvc.main(["--base", str(base), "--render", str(render), "--out", str(tmp_path / "o"), *flags])
     assert named in capsys.readouterr().err
+
+
+def _frames(t_cm, l1=0.1):
+    return [{"name": f"frame-{i:06d}", "t_err_m": t / 100, "r_err_deg": 1.0, "coord_l1_m": l1} for i, t in enumerate(t_cm)]
+
+
+def test_segments_show_where_an_arm_wins():
+    ctrl = [_frames([1, 1, 9, 9, 9, 9]), _frames([1, 9, 9, 9, 9, 9])]
+    views = [_frames([9, 9, 1, 1, 1, float("inf")], 0.2), _frames([9, 9, 1, 1, 1, 1], 0.2)]
+    segs = vvc.segments({"control": ctrl, "views": views}, 3)
+    assert [(g["first"], g["last"], g["n"]) for g in segs] == [("frame-000000", "frame-000001", 2),
+                                                               ("frame-000002", "frame-000003", 2),
+                                                               ("frame-000004", "frame-000005", 2)]
+    assert [g["control"]["acc_5cm_5deg"] for g in segs] == pytest.approx([75.0, 0.0, 0.0])  # mean of 100 and 50
+    assert [g["views"]["acc_5cm_5deg"] for g in segs] == pytest.approx([0.0, 100.0, 75.0])  # a failure counts
+    assert segs[0]["views"]["mean_coord_l1_m"] == pytest.approx(0.2)
+    md = "\n".join(vvc.segments_markdown(segs))
+    assert "| frame-000002 – frame-000003 | 2 | 0.0 | 100.0 | +100.0 |" in md
+    assert vvc.segments({"control": ctrl, "views": views}, 10)[-1]["n"] == 1  # no more segments than queries
+    with pytest.raises(ValueError, match="different queries"):
+        vvc.segments({"control": ctrl, "views": [_frames([1, 1])]}, 2)
