@@ -277,6 +277,67 @@ def depth_residuals(depth_a, K_a, c2w_a, depth_b, K_b, c2w_b, *, max_px: float =
     return r[keep]
 
 
+def color_agreement(rgb, depth, K, c2w, others, *, tol: float = 0.1, max_depth_diff: float = 0.05,
+                    blur_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Does a (rendered) view's colour agree with real frames that see the same surface?
+
+    Every pixel of the view with ``depth > 0`` is back-projected with ``K`` / ``c2w`` and projected
+    into each frame of ``others`` (nearest pixel). The frame *sees* it where its own depth there is
+    valid and within ``max_depth_diff`` (m) of the point's z-depth in that frame (an occlusion check).
+    Where seen, the view's colour is compared with the frame's, blurred by a Gaussian of ``blur_px``
+    (pixels; renders are smoother than captures, 0 = off) and shifted by the per-channel median
+    difference over the pixels that frame sees (exposure and white balance differ per frame): the
+    pixel *agrees* with that frame where the mean absolute difference over the channels is ``<= tol``.
+
+    Args:
+        rgb: [H, W, 3] colour of the view, uint8 (0..255) or float in [0, 1].
+        depth: [H, W] z-depth (m) of the view, ``<= 0`` or non-finite = no surface.
+        K: [3, 3] intrinsics; c2w: [4, 4] camera-to-world (OpenCV axes).
+        others: iterable of ``(rgb [h, w, 3], depth [h, w], K [3, 3], c2w [4, 4])`` real frames, same
+            conventions (any size).
+        tol: colour tolerance, fraction of the full range.
+
+    Returns:
+        ``seen`` [H, W] bool: some frame sees the pixel; ``agree`` [H, W] bool: some frame that sees it
+        agrees with its colour (``agree`` implies ``seen``).
+    """
+    import cv2
+
+    def _unit(im):
+        im = np.asarray(im)
+        return im.astype(np.float32) / 255.0 if im.dtype == np.uint8 else im.astype(np.float32)
+
+    img = _unit(rgb)
+    depth = np.asarray(depth, np.float64)
+    H, W = depth.shape
+    seen = np.zeros(H * W, bool)
+    agree = np.zeros(H * W, bool)
+    valid = np.isfinite(depth) & (depth > 0)
+    pts = backproject(np.where(valid, depth, 0.0), K, c2w).reshape(-1, 3).astype(np.float64)
+    src = np.flatnonzero(valid.ravel())
+    col = img.reshape(-1, 3)[src]
+    for o_rgb, o_depth, o_K, o_c2w in others:
+        o_img = _unit(o_rgb)
+        if blur_px > 0:
+            o_img = cv2.GaussianBlur(o_img, (0, 0), blur_px)
+        o_depth = np.asarray(o_depth)
+        h, w = o_depth.shape
+        uv, z = project(pts[src], o_K, o_c2w)
+        ok = np.isfinite(uv).all(axis=1) & (z > 0)
+        u = np.floor(np.where(ok, uv[:, 0], -1)).astype(np.int64)
+        v = np.floor(np.where(ok, uv[:, 1], -1)).astype(np.int64)
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        zo = np.where(ok, o_depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)], 0.0)
+        ok &= (zo > 0) & (np.abs(z - zo) <= max_depth_diff)
+        if not ok.any():
+            continue
+        diff = col[ok] - o_img[v[ok], u[ok]]
+        diff -= np.median(diff, axis=0)
+        seen[src[ok]] = True
+        agree[src[ok][np.abs(diff).mean(axis=1) <= tol]] = True
+    return seen.reshape(H, W), agree.reshape(H, W)
+
+
 def rigid_fit_batched(src_BN3, dst_BN3, weights_BN=None, *, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares rigid transforms (Kabsch/Umeyama without scale), many problems at once.
 

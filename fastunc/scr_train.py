@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
-from .geometry import backproject
+from .geometry import backproject, color_agreement
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .progress import progress_bar
 from .scene import downscale_frame, load_scene, load_spaced, scene_bounds
@@ -105,6 +105,9 @@ class TrainConfig:
     view_geometry: str = "tsdf"  # coordinates of rendered views: "tsdf" (real depth fused, ray-cast) or "render"
     tsdf_voxel: float = 0.0  # TSDF voxel (m); 0 = longest side of the scene box / 256, at least 1 cm
     tsdf_agree_m: float = 0.05  # with "tsdf": pixels whose render depth is further than this from the TSDF's are ignored
+    view_color_tol: float = 0.0  # > 0: rendered pixels whose colour differs by more than this (mean |Δ| of 0..1 RGB)
+    # from every one of the view's nearest real frames that sees the surface, or that none of them sees, are ignored
+    view_color_frames: int = 4  # with view_color_tol: the real frames checked per view (nearest camera first)
     real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
     l1_warmup: float = 0.3  # evidential head: fraction of the steps trained with the L1 loss on γ first (the NIG
     # loss alone shrinks the gradients of far-off pixels: demo, 500 steps, median 141.7 cm without, 20.6 cm with)
@@ -127,7 +130,9 @@ class TrainConfig:
             raise ValueError(f"view_geometry: expected 'tsdf' or 'render', got {self.view_geometry!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision: expected 'auto', 'fp32' or 'bf16', got {self.precision!r}")
-        for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames"):
+        if self.view_color_tol < 0:
+            raise ValueError(f"view_color_tol: must be >= 0, got {self.view_color_tol}")
+        for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames", "view_color_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("downscale", "eval_every", "threads", "batch_size"):
@@ -208,7 +213,7 @@ def load_frames(scene: str | Path, split: str, every: int, downscale: int):
 
 def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConfig,
                       hw: tuple[int, int] | None = None, names: list[str] | None = None,
-                      tsdf=None) -> list[ViewTargets]:
+                      tsdf=None, real=None) -> list[ViewTargets]:
     """Rendered views of the render stage, with ignore masks and κ weights.
 
     ``render_dir`` is a frames-layout scene (``frame-XXXXXX.color.png``, ``.depth.png``, ``.pose.txt``,
@@ -227,7 +232,14 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
             in it (at the training resolution) instead of taken from the render, and pixels where
             the TSDF has no surface or the render depth is more than ``cfg.tsdf_agree_m`` away from
             it (the colour then belongs to another surface) are ignored. ``None``: render depth.
+        real: the real training frames (:class:`fastunc.scene.Frame`, at ``hw``); with
+            ``cfg.view_color_tol > 0`` each view's pixels are checked against its
+            ``cfg.view_color_frames`` nearest frames by :func:`fastunc.geometry.color_agreement`
+            (at the view's depth: the TSDF's or the render's) and ignored unless one of them sees
+            the surface with the same colour.
     """
+    if cfg.view_color_tol > 0 and not real:
+        raise ValueError("view_color_tol > 0 needs the real frames to check the views' colour against")
     root = Path(render_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"--extra: render folder not found: {root}")
@@ -253,12 +265,25 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
 
             depth = tsdf.raycast(fr.K, fr.c2w, *depth.shape)
             keep &= depth_agreement(depth, unc["depth"], cfg.tsdf_agree_m)
+        if cfg.view_color_tol > 0:
+            others = [(o.rgb, o.depth, o.K, o.c2w) for o in nearest_frames(real, fr.c2w, cfg.view_color_frames)]
+            keep &= color_agreement(fr.rgb, depth, fr.K, fr.c2w, others, tol=cfg.view_color_tol)[1]
         kappa = np.where(keep, kappa_from_variance(unc["color_var"], unc["depth_var"]), 0.0)
         fr.depth = depth
         views.append(frame_targets(fr, center, kappa))
-    log.info("extra: %d rendered views from %s (%.0f %% of pixels kept; depth from %s)", len(views), root,
-             100.0 * np.mean([(v.weight > 0).mean() for v in views]), "the TSDF" if tsdf is not None else "the render")
+    log.info("extra: %d rendered views from %s (%.0f %% of pixels kept; depth from %s%s)", len(views), root,
+             100.0 * np.mean([(v.weight > 0).mean() for v in views]), "the TSDF" if tsdf is not None else "the render",
+             f"; colour checked against {cfg.view_color_frames} real frames" if cfg.view_color_tol > 0 else "")
     return views
+
+
+def nearest_frames(frames, c2w, n: int, deg_per_m: float = 100.0) -> list:
+    """The ``n`` frames whose cameras are nearest to ``c2w`` [4, 4]: camera-centre distance (m) plus the
+    angle between the optical axes (degrees) / ``deg_per_m`` (100: 10° weigh as 10 cm)."""
+    T = np.stack([f.c2w for f in frames])
+    dist = np.linalg.norm(T[:, :3, 3] - c2w[:3, 3], axis=1)
+    ang = np.degrees(np.arccos(np.clip(T[:, :3, 2] @ c2w[:3, 2], -1.0, 1.0)))
+    return [frames[i] for i in np.argsort(dist + ang / deg_per_m, kind="stable")[:n]]
 
 
 def extra_source(entry: str | Path) -> tuple[Path, list[str] | None]:
@@ -641,7 +666,7 @@ def run_train(cfg: TrainConfig) -> Path:
         tsdf = fuse_tsdf(frames, voxel=cfg.tsdf_voxel, progress=True)
     for d in cfg.extra:
         root, names = extra_source(d)
-        views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names, tsdf=tsdf)
+        views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names, tsdf=tsdf, real=frames)
     eval_frames = _eval_frames(cfg)
     t_data = time.perf_counter() - t0
     log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
@@ -820,6 +845,7 @@ def _train_cmd(args: argparse.Namespace) -> int:
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
         view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
+        view_color_tol=args.view_color_tol, view_color_frames=args.view_color_frames,
         eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
         aug_rotation_deg=args.aug_rotation_deg, aug_scale=args.aug_scale, aug_shift=args.aug_shift,
         crop=args.crop,
@@ -877,6 +903,11 @@ def register_cli(subparsers) -> None:
     t.add_argument("--view-geometry", choices=("tsdf", "render"), default=d.view_geometry,
                    help="scene coordinates of rendered views: real depth fused into a TSDF and ray-cast (default), "
                    "or the render's own depth")
+    t.add_argument("--view-color-tol", type=float, default=d.view_color_tol,
+                   help="with --extra: ignore rendered pixels whose colour differs by more than this (mean |Δ| "
+                   "of 0..1 RGB) from each of the view's nearest real frames that sees them (default 0 = off)")
+    t.add_argument("--view-color-frames", type=int, default=d.view_color_frames,
+                   help="with --view-color-tol: real frames checked per view (default %(default)s)")
     t.add_argument("--real-fraction", type=float, default=d.real_fraction,
                    help="with --extra: share of each batch from the real frames (default %(default)s; 0 = uniform)")
     t.add_argument("--l1-warmup", type=float, default=d.l1_warmup,

@@ -62,7 +62,7 @@ def curve_styles(curves: dict) -> dict[str, dict]:
     return styles
 
 
-VIEWS_INFO = ("view_geometry", "real_fraction", "max_color_var")  # the views arm's settings, recorded in results
+VIEWS_INFO = ("view_geometry", "real_fraction", "max_color_var", "view_color_tol")  # the views arm's settings, recorded in results
 
 
 def _say(msg: str) -> None:
@@ -159,7 +159,9 @@ def results_markdown(res: dict) -> str:
            f"lr {info['lr']:g} with the same seed; the views arm adds {info['n_selected']} selected views of "
            f"`{info['render']}` (k = {info['k']}; scene coordinates from {info.get('view_geometry', 'tsdf')}; "
            f"real share of a batch {info.get('real_fraction', 0.5):g}; pixels with colour variance over "
-           f"{info.get('max_color_var', 0.02):g} ignored). "
+           f"{info.get('max_color_var', 0.02):g} ignored" + (
+               f", and pixels whose colour disagrees with the nearest real frames by over {info['view_color_tol']:g}"
+               if info.get("view_color_tol") else "") + "). "
            f"{info['n_queries']} test queries, confident 60 % of the "
            "correspondences, RANSAC-PnP.", "", head, "|" + " --- |" * (len(SHOWN) + 2)]
     out.append("| base (no finetuning) | 1 | " + " | ".join(f"{res['base'][k]:.{d}f}" for k, _, d, _ in SHOWN) + " |")
@@ -210,6 +212,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-color-var", type=float, default=None,
                     help="views arm: ignore rendered pixels with colour variance over this (default: the base's "
                          "setting, 0.02)")
+    ap.add_argument("--view-color-tol", type=float, default=None,
+                    help="views arm: ignore rendered pixels whose colour disagrees with the view's nearest real "
+                         "frames by more than this (default: the base's setting, 0 = off)")
     ap.add_argument("--segments", type=int, default=5,
                     help="cut the queries into this many contiguous runs for the per-segment table (default 5: the "
                          "test blocks of a 500-query block split)")
@@ -221,7 +226,10 @@ def main(argv=None) -> int:
         ap.error(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
     if args.max_color_var is not None and args.max_color_var <= 0:
         ap.error(f"--max-color-var must be > 0, got {args.max_color_var}")
+    if args.view_color_tol is not None and args.view_color_tol < 0:
+        ap.error(f"--view-color-tol must be >= 0, got {args.view_color_tol}")
     views = {"view_geometry": args.view_geometry or None, "max_color_var": args.max_color_var,
+             "view_color_tol": args.view_color_tol,
              "real_fraction": None if args.real_fraction < 0 else args.real_fraction}
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
         if not path.exists():

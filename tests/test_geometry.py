@@ -331,3 +331,53 @@ def test_depth_residuals_show_a_pose_error_along_the_optical_axis():
     assert abs(np.median(r) + 0.03) < 1e-6  # A's surface is 3 cm closer to where B is believed to be
     with pytest.raises(Exception):
         g.depth_residuals(np.zeros(5), Kp, A, db, Kp, B)
+
+
+def _wall_colour(depth, Kp, c2w):
+    """[H, W, 3] float colour painted on the world points of ``depth``: smooth in world x, the pillar bluer."""
+    X = g.backproject(depth, Kp, c2w)
+    pillar = np.isclose(X[..., 2], 1.85, atol=1e-3)
+    return np.stack([0.5 + 0.4 * np.sin(3.0 * X[..., 0]), np.full(depth.shape, 0.5), 0.3 + 0.4 * pillar],
+                    -1).astype(np.float32)
+
+
+def test_color_agreement_exact_colours_agree_where_seen_and_occlusions_are_not_seen():
+    Kp, hw, A, B, da, db = _wall_and_pillar_pair()
+    ca, cb = _wall_colour(da, Kp, A), _wall_colour(db, Kp, B)
+    seen, agree = g.color_agreement(ca, da, Kp, A, [(cb, db, Kp, B)], tol=0.05, blur_px=0)
+    assert seen.shape == hw and seen.mean() > 0.5
+    assert not (agree & ~seen).any()
+    assert (seen & ~agree).sum() <= 4 * hw[0]  # at most the pixels that straddle an edge
+    # A's wall behind the pillar in B is not seen (B's depth there is the pillar's, 15 cm nearer):
+    # a band of columns, checked against the geometry: their rays to B cross the pillar's x-range
+    X = g.backproject(da, Kp, A)
+    s = 1.0 - 1.85 / X[..., 2]  # the segment from the wall point to B (at x = 0.6) reaches z = 1.85 at s
+    x_at_pillar = X[..., 0] + (0.6 - X[..., 0]) * s
+    hidden = (da == 2.0) & (x_at_pillar > 0.21) & (x_at_pillar < 0.39)
+    assert hidden.sum() >= hw[0] and not seen[hidden].any()
+    # an exposure offset of the real frame changes nothing; a wrong patch of the view is caught
+    _, agree_exp = g.color_agreement(ca, da, Kp, A, [(np.clip(cb + 0.1, 0, 1), db, Kp, B)], tol=0.05, blur_px=0)
+    assert (agree_exp == agree).mean() > 0.99
+    wrong = ca.copy()
+    wrong[10:20, 80:100, 0] += 0.5
+    _, agree_w = g.color_agreement(wrong, da, Kp, A, [(cb, db, Kp, B)], tol=0.05, blur_px=0)
+    patch = np.zeros(hw, bool)
+    patch[10:20, 80:100] = True
+    assert seen[patch].all() and not agree_w[patch].any()
+    np.testing.assert_array_equal(agree_w[~patch], agree[~patch])
+
+
+def test_color_agreement_inputs():
+    Kp, hw, A, B, da, db = _wall_and_pillar_pair()
+    ca, cb = _wall_colour(da, Kp, A), _wall_colour(db, Kp, B)
+    as_u8 = lambda c: np.round(c * 255).astype(np.uint8)  # noqa: E731
+    _, agree_f = g.color_agreement(ca, da, Kp, A, [(cb, db, Kp, B)], tol=0.05, blur_px=0)
+    _, agree_u = g.color_agreement(as_u8(ca), da, Kp, A, [(as_u8(cb), db, Kp, B)], tol=0.05, blur_px=0)
+    assert (agree_f == agree_u).mean() > 0.99  # 8-bit input is read as 0..255
+    seen, agree = g.color_agreement(ca, da, Kp, A, [], tol=0.05)
+    assert not seen.any() and not agree.any()  # no frames: nothing verified
+    no_depth = da.copy()
+    no_depth[:, :30] = 0.0
+    no_depth[:, 30:40] = np.nan
+    seen, _ = g.color_agreement(ca, no_depth, Kp, A, [(cb, db, Kp, B)], tol=0.05, blur_px=0)
+    assert not seen[:, :40].any()

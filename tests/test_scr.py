@@ -489,6 +489,55 @@ def test_rendered_views_take_their_coordinates_from_the_tsdf(demo, tmp_path):
         assert np.median(np.linalg.norm(vt.coords[ok] - gt[ok], axis=-1)) < 0.01
 
 
+def test_rendered_views_colour_is_checked_against_the_nearest_real_frames(demo, tmp_path):
+    from fastunc.geometry import color_agreement
+    from fastunc.scr_train import nearest_frames
+
+    sc = _write_render_dir(demo, tmp_path / "render")
+    names = {fr.name for fr in sc.frames}
+    real = [fr for fr in load_scene(demo, split="train").frames if fr.name not in names]  # other viewpoints only
+    for fr in sc.frames:  # a wrong patch of colour in every view (a floater, a smear)
+        p = tmp_path / "render" / f"{fr.name}.color.png"
+        img = cv2.imread(str(p))
+        img[10:30, 36:56] ^= 0x80  # every channel off by half the range
+        cv2.imwrite(str(p), img)
+    off = load_render_views(tmp_path / "render", np.zeros(3), TrainConfig(scene="", downscale=1))
+    cfg = TrainConfig(scene="", downscale=1, view_color_tol=0.1, view_color_frames=3)
+    on = load_render_views(tmp_path / "render", np.zeros(3), cfg, real=real)
+    right = np.ones((48, 64), bool)  # the views' pixels the variance mask keeps, but the wrong patch
+    right[:, :32] = False
+    right[10:30, 36:56] = False
+    for fr, vo, vc in zip(sc.frames, off, on):
+        assert (vo.weight[10:30, 36:56] > 0).all()  # without the check the wrong colours are trained on
+        assert (vc.weight[10:30, 36:56] == 0).all()
+        seen, _ = color_agreement(fr.rgb, fr.depth, fr.K, fr.c2w,
+                                  [(o.rgb, o.depth, o.K, o.c2w) for o in nearest_frames(real, fr.c2w, 3)])
+        assert seen[right].mean() > 0.7
+        assert (vc.weight[right & seen] > 0).mean() > 0.95  # consistent colours stay where the frames see them
+        assert not (vc.weight[~seen] > 0).any()  # and what no real frame sees is not trusted
+        assert not (vc.weight[vo.weight == 0] > 0).any()  # the check only ever removes pixels
+    with pytest.raises(ValueError, match="real frames"):
+        load_render_views(tmp_path / "render", np.zeros(3), cfg)
+    with pytest.raises(ValueError, match="view_color_tol"):
+        TrainConfig(scene="", view_color_tol=-0.1)
+
+
+def test_nearest_frames_weighs_distance_and_angle():
+    from fastunc.scene import Frame
+    from fastunc.scr_train import nearest_frames
+
+    def cam(x, yaw_deg):
+        c2w = np.eye(4)
+        a = np.radians(yaw_deg)
+        c2w[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        c2w[0, 3] = x
+        return Frame(f"f{x}-{yaw_deg}", np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), np.eye(3), c2w)
+
+    frames = [cam(0.3, 0), cam(0.05, 40), cam(0.1, 0), cam(0.0, 5)]
+    got = [f.name for f in nearest_frames(frames, cam(0.0, 0).c2w, 3)]
+    assert got == ["f0.0-5", "f0.1-0", "f0.3-0"]  # 40° weigh as 40 cm: behind 30 cm straight on
+
+
 def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch):
     """A run killed after its mid-run checkpoint and resumed ends bit-identical to an uninterrupted one
     (the RNG and the batch queues of real and rendered views are checkpointed)."""
