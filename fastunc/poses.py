@@ -196,3 +196,44 @@ def read_pose_matrix(path, *, tol: float = ROTATION_TOL) -> np.ndarray:
     [4, 4] with the rotation re-orthonormalised (ValueError naming the file beyond ``tol``)."""
     T = read_matrix(path, (4, 4), what="pose")
     return check_pose(T, what=str(path), tol=tol)
+
+
+def nearest_poses(poses_N44, c2w, n: int, deg_per_m: float = 100.0) -> np.ndarray:
+    """Indices of the ``n`` cameras of ``poses_N44`` [N, 4, 4] nearest to ``c2w`` [4, 4] (camera-to-world),
+    nearest first: camera-centre distance (m) plus the angle between the optical axes (degrees) divided
+    by ``deg_per_m`` (100: 10° weigh as 10 cm)."""
+    T = np.asarray(poses_N44, np.float64)
+    c2w = np.asarray(c2w, np.float64)
+    dist = np.linalg.norm(T[:, :3, 3] - c2w[:3, 3], axis=1)
+    ang = np.degrees(np.arccos(np.clip(T[:, :3, 2] @ c2w[:3, 2], -1.0, 1.0)))
+    return np.argsort(dist + ang / deg_per_m, kind="stable")[:n]
+
+
+def transfer_poses(c2w_M44, src_N44, dst_N44) -> np.ndarray:
+    """Cameras posed in one world moved into another by the local correction of the nearest camera.
+
+    ``src_N44`` and ``dst_N44`` [N, 4, 4] are the same N cameras in two worlds (e.g. a field's refined
+    training cameras and the scene's own poses, which differ by a few cm that vary along the capture).
+    A camera ``c`` of the source world [4, 4] becomes ``dst_i · src_i⁻¹ · c`` with ``i`` its nearest
+    source camera (:func:`nearest_poses`): what ``c`` sees in the source world is then where the
+    destination world has it. A rigid change of world, ``dst_i = G · src_i`` for all i, maps every
+    camera exactly to ``G · c``.
+
+    Args:
+        c2w_M44: [M, 4, 4] (or [4, 4]) camera-to-world in the source world.
+
+    Returns:
+        [M, 4, 4] (or [4, 4]) float64 camera-to-world in the destination world.
+    """
+    src = np.asarray(src_N44, np.float64)
+    dst = np.asarray(dst_N44, np.float64)
+    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 4) or not len(src):
+        raise ValueError(f"transfer_poses: src and dst must be the same [N, 4, 4] cameras, got {src.shape} and {dst.shape}")
+    c = np.asarray(c2w_M44, np.float64)
+    one = c.ndim == 2
+    c = c[None] if one else c
+    out = np.empty_like(c)
+    for k, ck in enumerate(c):
+        i = nearest_poses(src, ck, 1)[0]
+        out[k] = dst[i] @ np.linalg.inv(src[i]) @ ck
+    return out[0] if one else out

@@ -18,7 +18,8 @@ data, ``fastunc scr train --extra``)::
     camera-intrinsics.txt          3x3 K of every view
     split_all.txt                  the complete views, one name a line
     frames/frame-XXXXXX.depth.png  uint16 z-depth in mm; 0 where opacity < opacity_threshold
-    frames/frame-XXXXXX.pose.txt   4x4 camera-to-world (OpenCV axes x right, y down, z forward; m)
+    frames/frame-XXXXXX.pose.txt   4x4 camera-to-world (OpenCV axes x right, y down, z forward; m),
+                                   in the scene's world (see "Refined cameras")
     frames/frame-XXXXXX.unc.npz    float32 [H, W]: depth (z-depth, m; Sum w t dz, not masked),
                                    color_var (isotropic, per channel), depth_var (m^2 of the
                                    z-depth), opacity (Sum w)
@@ -34,6 +35,13 @@ from the poses file (or the scene's frame name).  Summary columns, over the pixe
 ``depth_var_mean``, ``depth_var_p90``, ``depth_min``, ``depth_median``; ``opaque_fraction`` over
 all pixels; ``out_of_bounds`` (camera centre outside the run's AABB: rendered, but flagged); in
 ``--split`` mode also ``psnr`` (of the written 8-bit RGB) and ``depth_mae`` (m, valid real depth).
+
+Refined cameras.  A fit with ``pose_refine`` has its own world: its training cameras moved by a
+few cm that vary along the capture.  Candidates (``fastunc candidates`` takes the refined cameras)
+are rendered as posed, in the field's world, and each view's ``pose.txt`` is moved into the scene's
+world by the correction of its nearest training camera (:func:`fastunc.poses.transfer_poses`), so
+that E-SCRNet, whose scene coordinates and TSDF use the scene's poses, sees the rendered colour
+where the scene has it.  ``--split`` views are the scene's own poses and are written as they are.
 
 Resuming.  Each file is written atomically and a view's ``color.png`` last, so a view is complete
 iff its ``color.png`` exists; re-running skips complete views (their summary rows are recomputed
@@ -129,6 +137,11 @@ class _View:
     K: np.ndarray  # [3, 3]
     hw: tuple[int, int]
     gt: Frame | None = None  # real frame (split mode)
+    scene_c2w: np.ndarray | None = None  # [4, 4] the pose in the scene's world, written to pose.txt; None = c2w
+
+    @property
+    def written_c2w(self) -> np.ndarray:
+        return self.c2w if self.scene_c2w is None else self.scene_c2w
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,7 +228,9 @@ def _plan(cfg: RenderConfig):
     model, grid, fcfg, ck = load_run(run)
     if cfg.candidates is not None:
         K, hw = _base_camera(cfg, ck, run)
-        views = [_View(n, T, K, hw) for n, T in zip(names, poses)]
+        scene_c2w = _to_scene_world(fcfg, ck, poses)
+        views = [_View(n, T, K, hw, scene_c2w=None if scene_c2w is None else scene_c2w[i])
+                 for i, (n, T) in enumerate(zip(names, poses))]
         source = {"candidates": str(Path(cfg.candidates).resolve())}
     else:
         scene = load_scene(fcfg.scene, downscale=fcfg.downscale * cfg.downscale, split=cfg.split)
@@ -233,6 +248,23 @@ def _plan(cfg: RenderConfig):
     return model, grid, fcfg, ck, views, source
 
 
+def _to_scene_world(fcfg, ck: dict, poses_M44: np.ndarray) -> np.ndarray | None:
+    """Poses of the field's world [M, 4, 4] in the scene's (module docstring, "Refined cameras"); None when
+    the fit did not refine its cameras (one world)."""
+    if "poses" not in ck:
+        return None
+    from .fit import run_train_poses
+    from .poses import transfer_poses
+
+    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
+    own = np.stack([f.c2w for f in scene.frames])
+    out = transfer_poses(poses_M44, run_train_poses(ck, scene.names, own), own)
+    shift = np.linalg.norm(out[:, :3, 3] - np.asarray(poses_M44)[:, :3, 3], axis=1)
+    log.info("render: the fit refined its cameras; views' poses moved into the scene's world by %.1f cm "
+             "(mean; max %.1f)", 100 * shift.mean(), 100 * shift.max())
+    return out
+
+
 def _manifest(cfg: RenderConfig, fcfg, ck: dict, views: list[_View], source: dict, march: MarchConfig,
               depth_range) -> dict:
     h = hashlib.sha256()
@@ -241,7 +273,7 @@ def _manifest(cfg: RenderConfig, fcfg, ck: dict, views: list[_View], source: dic
     return {"run": str(Path(cfg.run).resolve()), "iteration": int(ck["iteration"]), **source,
             "K": views[0].K.tolist(), "hw": list(views[0].hw), "n_views": len(views), "poses_sha256": h.hexdigest(),
             "march": asdict(march), "backend": fcfg.backend, "opacity_threshold": cfg.opacity_threshold,
-            "depth_range": list(depth_range)}
+            "depth_range": list(depth_range), "poses_to_scene_world": views[0].scene_c2w is not None}
 
 
 _COMPARED = ("run", "iteration", "K", "hw", "n_views", "poses_sha256", "march", "opacity_threshold", "depth_range")
@@ -295,7 +327,7 @@ def _render_one(model, grid, march, view: _View, fdir: Path, pdir: Path, stem: s
     rgb8 = np.rint(np.clip(r["rgb"], 0.0, 1.0) * 255.0).astype(np.uint8)
     unc = {k: np.ascontiguousarray(r[k], dtype=np.float32) for k in UNC_KEYS}
     atomic_write_png(fdir / f"{stem}.depth.png", depth_to_png_mm(unc["depth"], unc["opacity"], cfg.opacity_threshold))
-    atomic_write_text(fdir / f"{stem}.pose.txt", _matrix_text(view.c2w))
+    atomic_write_text(fdir / f"{stem}.pose.txt", _matrix_text(view.written_c2w))
     atomic_save_npz(fdir / f"{stem}.unc.npz", **unc)
     if cfg.previews:
         atomic_write_png(pdir / f"{stem}.png", _preview(r, rgb8, view.gt, cfg, depth_range))
@@ -344,7 +376,7 @@ def render_views(cfg: RenderConfig, progress: bool = True) -> dict:
     for i, view in enumerate(bar):
         stem = f"frame-{i:06d}"
         if not cfg.force and _complete(fdir, stem) and np.allclose(read_pose_matrix(fdir / f"{stem}.pose.txt"),
-                                                                   view.c2w, atol=1e-9):
+                                                                   view.written_c2w, atol=1e-9):
             unc, rgb8 = _read_view(fdir, stem)
         else:
             t0 = time.perf_counter()

@@ -38,6 +38,7 @@ import torch
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject, color_agreement
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
+from .poses import nearest_poses
 from .progress import progress_bar
 from .scene import downscale_frame, load_scene, load_spaced, scene_bounds
 from .scr_net import NetConfig, SCRNet
@@ -277,13 +278,9 @@ def load_render_views(render_dir: str | Path, center: np.ndarray, cfg: TrainConf
     return views
 
 
-def nearest_frames(frames, c2w, n: int, deg_per_m: float = 100.0) -> list:
-    """The ``n`` frames whose cameras are nearest to ``c2w`` [4, 4]: camera-centre distance (m) plus the
-    angle between the optical axes (degrees) / ``deg_per_m`` (100: 10° weigh as 10 cm)."""
-    T = np.stack([f.c2w for f in frames])
-    dist = np.linalg.norm(T[:, :3, 3] - c2w[:3, 3], axis=1)
-    ang = np.degrees(np.arccos(np.clip(T[:, :3, 2] @ c2w[:3, 2], -1.0, 1.0)))
-    return [frames[i] for i in np.argsort(dist + ang / deg_per_m, kind="stable")[:n]]
+def nearest_frames(frames, c2w, n: int) -> list:
+    """The ``n`` frames whose cameras are nearest to ``c2w`` [4, 4] (:func:`fastunc.poses.nearest_poses`)."""
+    return [frames[i] for i in nearest_poses(np.stack([f.c2w for f in frames]), c2w, n)]
 
 
 def extra_source(entry: str | Path) -> tuple[Path, list[str] | None]:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fastunc.geometry import quat_to_rotmat
-from fastunc.poses import read_matrix, read_pose_matrix, read_poses, write_poses
+from fastunc.poses import nearest_poses, read_matrix, read_pose_matrix, read_poses, transfer_poses, write_poses
 
 
 def random_poses(n, seed=0):
@@ -120,3 +120,48 @@ def test_single_matrix_files(tmp_path):
     k.write_text("500 0 320\n0 500 inf\n0 0 1\n")
     with pytest.raises(ValueError, match=f"{k}:2.*NaN or inf"):
         read_matrix(k, (3, 3), what="intrinsics")
+
+
+def _random_pose(rng):
+    q = rng.normal(size=4)
+    T = np.eye(4)
+    T[:3, :3] = quat_to_rotmat(q / np.linalg.norm(q))
+    T[:3, 3] = rng.normal(size=3)
+    return T
+
+
+def test_transfer_poses_is_exact_for_a_rigid_change_of_world():
+    rng = np.random.default_rng()
+    src = np.stack([_random_pose(rng) for _ in range(6)])
+    G = _random_pose(rng)
+    cams = np.stack([_random_pose(rng) for _ in range(4)])
+    np.testing.assert_allclose(transfer_poses(cams, src, G @ src), G @ cams, atol=1e-9)
+    np.testing.assert_allclose(transfer_poses(cams[0], src, src), cams[0], atol=1e-12)  # same world: unchanged
+
+
+def test_transfer_poses_takes_the_nearest_cameras_correction():
+    src = np.stack([np.eye(4)] * 2)
+    src[1, 0, 3] = 1.0  # two cameras 1 m apart along x
+    dst = src.copy()
+    dst[0, 1, 3] += 0.02  # the first moved 2 cm along y in the other world, the second 3 cm along z
+    dst[1, 2, 3] += 0.03
+    near0, near1 = np.eye(4), np.eye(4)
+    near0[0, 3], near1[0, 3] = 0.1, 0.9
+    out = transfer_poses(np.stack([near0, near1]), src, dst)
+    np.testing.assert_allclose(out[0, :3, 3], [0.1, 0.02, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out[1, :3, 3], [0.9, 0.0, 0.03], atol=1e-12)
+    with pytest.raises(ValueError, match="same"):
+        transfer_poses(near0, src, dst[:1])
+
+
+def test_nearest_poses_orders_by_distance_plus_angle():
+    def cam(x, yaw_deg):
+        a = np.radians(yaw_deg)
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[0, 3] = x
+        return T
+
+    poses = np.stack([cam(0.3, 0), cam(0.05, 40), cam(0.1, 0), cam(0.0, 5)])
+    assert nearest_poses(poses, cam(0.0, 0), 3).tolist() == [3, 2, 0]  # 40° weigh as 40 cm
+    assert nearest_poses(poses, cam(0.0, 0), 3, deg_per_m=1e6).tolist() == [3, 1, 2]  # distance alone

@@ -225,3 +225,37 @@ def test_candidates_cli_on_a_run(tiny_run, tmp_path, capsys):
     np.testing.assert_allclose(cands.c2w, c2w, atol=1e-12)  # same seed, same poses
     assert main(["candidates", str(tmp_path / "nope")]) == 2
     assert "no such run folder" in capsys.readouterr().err
+
+
+def test_views_of_a_field_with_refined_cameras_are_posed_in_the_scenes_world(tiny_run, tmp_path):
+    """A fit that moved its cameras renders candidates in its own world; pose.txt is the scene's."""
+    from fastunc.fit import FramePoseCorrection, run_train_poses
+
+    run, scene = tiny_run
+    moved = tmp_path / "run"
+    shutil.copytree(run, moved)
+    ck = torch.load(moved / "checkpoint.pt", weights_only=False)
+    pc = FramePoseCorrection(len(ck["train_frames"]))
+    with torch.no_grad():
+        pc.tau[:, 0] = torch.tensor([0.03, -0.01, -0.01, -0.01])  # centred: frame 0 moved 3 cm along x
+        pc.omega[:, 1] = torch.tensor([0.02, 0.0, -0.01, -0.01])
+    ck["poses"] = pc.state_dict()
+    torch.save(ck, moved / "checkpoint.pt")
+    frames = load_scene(scene, names=list(ck["train_frames"])).frames
+    own = np.stack([f.c2w for f in frames])
+    refined = run_train_poses(ck, [f.name for f in frames], own)
+    assert np.abs(refined[0, :3, 3] - own[0, :3, 3]).max() > 0.02
+    pfile = write_poses(tmp_path / "poses.txt", refined[:2], ["a", "b"])  # cameras of the field's world
+    summary = render_views(RenderConfig(run=str(moved), candidates=str(pfile), out=str(tmp_path / "v")), progress=False)
+    for i in range(2):  # written in the scene's world: the training cameras' own poses
+        np.testing.assert_allclose(read_pose_matrix(tmp_path / "v" / "frames" / f"frame-{i:06d}.pose.txt"), own[i],
+                                   atol=1e-9)
+    assert json.loads((tmp_path / "v" / "render.json").read_text())["poses_to_scene_world"] is True
+    # ... rendered where the field has them: the same image as the unmoved run's render at its own pose
+    plain = render_views(RenderConfig(run=str(run), candidates=str(pfile), out=str(tmp_path / "p")), progress=False)
+    assert summary["views"][0]["color_var_mean"] == pytest.approx(plain["views"][0]["color_var_mean"])
+    np.testing.assert_array_equal(read_rgb(tmp_path / "v" / "frames" / "frame-000000.color.png"),
+                                  read_rgb(tmp_path / "p" / "frames" / "frame-000000.color.png"))
+    # a re-run resumes (the written poses are what it compares with), nothing re-rendered
+    again = render_views(RenderConfig(run=str(moved), candidates=str(pfile), out=str(tmp_path / "v")), progress=False)
+    assert again["aggregate"]["n_rendered"] == 0

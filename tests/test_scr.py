@@ -522,22 +522,6 @@ def test_rendered_views_colour_is_checked_against_the_nearest_real_frames(demo, 
         TrainConfig(scene="", view_color_tol=-0.1)
 
 
-def test_nearest_frames_weighs_distance_and_angle():
-    from fastunc.scene import Frame
-    from fastunc.scr_train import nearest_frames
-
-    def cam(x, yaw_deg):
-        c2w = np.eye(4)
-        a = np.radians(yaw_deg)
-        c2w[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-        c2w[0, 3] = x
-        return Frame(f"f{x}-{yaw_deg}", np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), np.eye(3), c2w)
-
-    frames = [cam(0.3, 0), cam(0.05, 40), cam(0.1, 0), cam(0.0, 5)]
-    got = [f.name for f in nearest_frames(frames, cam(0.0, 0).c2w, 3)]
-    assert got == ["f0.0-5", "f0.1-0", "f0.3-0"]  # 40° weigh as 40 cm: behind 30 cm straight on
-
-
 def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch):
     """A run killed after its mid-run checkpoint and resumed ends bit-identical to an uninterrupted one
     (the RNG and the batch queues of real and rendered views are checkpointed)."""
