@@ -56,6 +56,10 @@ def test_per_seed_differences_and_verdicts():
     assert "within 2 std" in cells[4]  # +4.8 ± 3.2 points at 5 cm: not beyond 2 std
     assert "| control | 3 | 7.80 ± 0.08 |" in md
     assert "-0.10, -0.30, -0.20 cm" in md
+    assert "over 0.02 ignored)" in md and "nearest real frames" not in md  # the views arm's defaults, stated
+    res["info"].update(max_color_var=0.005, view_color_tol=0.1)
+    head = vvc.results_markdown(res).split("\n\n")[1]
+    assert "over 0.005 ignored" in head and "nearest real frames by over 0.1" in head
 
 
 def test_one_seed_is_never_called_a_clear_difference():
