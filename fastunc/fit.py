@@ -333,6 +333,39 @@ def run_train_poses(ck: dict, names: list[str], c2w_N44: np.ndarray) -> np.ndarr
     return pc.refined(torch.from_numpy(np.array(c2w_N44, dtype=np.float64)), sel).numpy()
 
 
+def transfer_to_world(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, to: str) -> np.ndarray | None:
+    """Cameras moved between the scene's world and the field's own, for a fit that refined its cameras.
+
+    ``pose_refine`` moves the training cameras by a few cm that vary along the capture, so the field
+    lives in a world a few cm off the scene's, differently in each region.  ``to="scene"`` takes
+    cameras of the field's world (candidates, rendered views) to the scene's; ``to="field"`` takes
+    the scene's (held-out frames) to where the field has them; both by the correction of the
+    nearest training camera (:func:`fastunc.poses.transfer_poses`).
+
+    Args:
+        c2w_M44: [M, 4, 4] camera-to-world poses.
+
+    Returns:
+        [M, 4, 4] float64, or ``None`` when the fit did not refine its cameras (one world).
+    """
+    from .poses import transfer_poses
+    from .scene import load_scene
+
+    if to not in ("scene", "field"):
+        raise ValueError(f"transfer_to_world: to must be 'scene' or 'field', got {to!r}")
+    if "poses" not in ck:
+        return None
+    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
+    own = np.stack([f.c2w for f in scene.frames])
+    refined = run_train_poses(ck, scene.names, own)
+    src, dst = (refined, own) if to == "scene" else (own, refined)
+    out = transfer_poses(c2w_M44, src, dst)
+    shift = np.linalg.norm(out[:, :3, 3] - np.asarray(c2w_M44)[:, :3, 3], axis=1)
+    log.info("the fit refined its cameras: %d poses moved into the %s's world by %.1f cm (mean; max %.1f)",
+             len(out), to, 100 * shift.mean(), 100 * shift.max())
+    return out
+
+
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:
     """[P, 3] world points back-projected from the frames' valid depth (subsampled)."""
     from .geometry import backproject

@@ -9,7 +9,8 @@ Colour error per pixel = mean over RGB of the squared error; depth error = squar
 Next to the raw PSNR (the headline) ``psnr_affine`` is the PSNR after a per-image affine colour fit of
 the render to the ground truth (:func:`fastunc.metrics.affine_psnr`): the gap between the two is what
 exposure and white balance cost, the rest is geometry and detail.  Renders use the neutral appearance
-(no per-frame colour transform: held-out frames have none).
+(no per-frame colour transform: held-out frames have none).  A fit that refined its cameras is rendered
+at each held-out pose moved into the field's world (:func:`fastunc.fit.transfer_to_world`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .fit import load_run, preview_panel
+from .fit import load_run, preview_panel, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
 from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
@@ -48,6 +49,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     """Evaluate a fit run on a held-out split; writes JSON and a sparsification plot."""
     model, grid, fcfg, ck = load_run(cfg.run)
     frames = load_spaced(fcfg.scene, cfg.split, cfg.max_frames, downscale=fcfg.downscale)  # only those are read
+    field_c2w = transfer_to_world(fcfg, ck, np.stack([f.c2w for f in frames]), "field")  # None: one world
     rng = np.random.default_rng(cfg.seed)
     per = {k: [] for k in ("psnr", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
@@ -57,7 +59,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     for i, f in enumerate(progress_bar(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
         H, W = f.hw
-        r = render_image(model, grid, fcfg.march, f.K, f.c2w, H, W, backend=fcfg.backend)
+        c2w = f.c2w if field_c2w is None else field_c2w[i]
+        r = render_image(model, grid, fcfg.march, f.K, c2w, H, W, backend=fcfg.backend)
         gt = f.rgb.astype(np.float32) / 255.0
         per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         per["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
@@ -100,6 +103,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k not in ("psnr", "psnr_affine")},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
+        "poses_to_field_world": field_c2w is not None,
         "train_seconds": float(ck.get("train_seconds", float("nan"))),
         "eval_seconds": seconds,
         "per_frame_psnr": [float(x) for x in per["psnr"]],

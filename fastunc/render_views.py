@@ -41,7 +41,8 @@ few cm that vary along the capture.  Candidates (``fastunc candidates`` takes th
 are rendered as posed, in the field's world, and each view's ``pose.txt`` is moved into the scene's
 world by the correction of its nearest training camera (:func:`fastunc.poses.transfer_poses`), so
 that E-SCRNet, whose scene coordinates and TSDF use the scene's poses, sees the rendered colour
-where the scene has it.  ``--split`` views are the scene's own poses and are written as they are.
+where the scene has it.  ``--split`` views are the scene's own poses: they are rendered where the
+field has them (the reverse move) and written as they are.
 
 Resuming.  Each file is written atomically and a view's ``color.png`` last, so a view is complete
 iff its ``color.png`` exists; re-running skips complete views (their summary rows are recomputed
@@ -218,7 +219,7 @@ def _base_camera(cfg: RenderConfig, ck: dict, run: Path) -> tuple[np.ndarray, tu
 
 def _plan(cfg: RenderConfig):
     """Validate the inputs and list the views: ``(model, grid, fit config, checkpoint, views, source)``."""
-    from .fit import load_run
+    from .fit import load_run, transfer_to_world
 
     cfg.validate()
     names = poses = None
@@ -228,14 +229,16 @@ def _plan(cfg: RenderConfig):
     model, grid, fcfg, ck = load_run(run)
     if cfg.candidates is not None:
         K, hw = _base_camera(cfg, ck, run)
-        scene_c2w = _to_scene_world(fcfg, ck, poses)
+        scene_c2w = transfer_to_world(fcfg, ck, poses, "scene")
         views = [_View(n, T, K, hw, scene_c2w=None if scene_c2w is None else scene_c2w[i])
                  for i, (n, T) in enumerate(zip(names, poses))]
         source = {"candidates": str(Path(cfg.candidates).resolve())}
     else:
         scene = load_scene(fcfg.scene, downscale=fcfg.downscale * cfg.downscale, split=cfg.split)
         frames = scene.frames_of(cfg.split) if cfg.split in scene.splits else scene.frames
-        views = [_View(f.name, f.c2w, f.K, f.hw, f) for f in frames]
+        field_c2w = transfer_to_world(fcfg, ck, np.stack([f.c2w for f in frames]), "field")
+        views = [_View(f.name, f.c2w if field_c2w is None else field_c2w[i], f.K, f.hw, f,
+                       scene_c2w=None if field_c2w is None else f.c2w) for i, f in enumerate(frames)]
         source = {"split": cfg.split, "scene": str(fcfg.scene)}
     Ks = {tuple(np.round(v.K, 9).reshape(-1)) for v in views}
     if len(Ks) != 1 or len({v.hw for v in views}) != 1:
@@ -246,23 +249,6 @@ def _plan(cfg: RenderConfig):
         log.warning("render: K and size are the 7-Scenes depth camera's; load_scene would apply its depth "
                     "registration to this folder (pass register_depth=False when loading it)")
     return model, grid, fcfg, ck, views, source
-
-
-def _to_scene_world(fcfg, ck: dict, poses_M44: np.ndarray) -> np.ndarray | None:
-    """Poses of the field's world [M, 4, 4] in the scene's (module docstring, "Refined cameras"); None when
-    the fit did not refine its cameras (one world)."""
-    if "poses" not in ck:
-        return None
-    from .fit import run_train_poses
-    from .poses import transfer_poses
-
-    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
-    own = np.stack([f.c2w for f in scene.frames])
-    out = transfer_poses(poses_M44, run_train_poses(ck, scene.names, own), own)
-    shift = np.linalg.norm(out[:, :3, 3] - np.asarray(poses_M44)[:, :3, 3], axis=1)
-    log.info("render: the fit refined its cameras; views' poses moved into the scene's world by %.1f cm "
-             "(mean; max %.1f)", 100 * shift.mean(), 100 * shift.max())
-    return out
 
 
 def _manifest(cfg: RenderConfig, fcfg, ck: dict, views: list[_View], source: dict, march: MarchConfig,

@@ -259,3 +259,19 @@ def test_views_of_a_field_with_refined_cameras_are_posed_in_the_scenes_world(tin
     # a re-run resumes (the written poses are what it compares with), nothing re-rendered
     again = render_views(RenderConfig(run=str(moved), candidates=str(pfile), out=str(tmp_path / "v")), progress=False)
     assert again["aggregate"]["n_rendered"] == 0
+    # the scene's own frames (--split) go the other way: rendered where the field has them, written as they are
+    split = render_views(RenderConfig(run=str(moved), split="train", out=str(tmp_path / "s")), progress=False)
+    assert [r["pose_id"] for r in split["views"]][:1] == [frames[0].name]
+    np.testing.assert_allclose(read_pose_matrix(tmp_path / "s" / "frames" / "frame-000000.pose.txt"), own[0], atol=1e-9)
+    np.testing.assert_array_equal(read_rgb(tmp_path / "s" / "frames" / "frame-000000.color.png"),
+                                  read_rgb(tmp_path / "p" / "frames" / "frame-000000.color.png"))
+    # and `fastunc eval` scores held-out frames where the field has them too
+    from fastunc.nerf_eval import EvalConfig, evaluate
+
+    res = evaluate(EvalConfig(run=str(moved), split="train", max_frames=0), progress=False)
+    model, grid, fcfg, _ = load_run(moved)
+    f0 = load_scene(scene, split="train").frames[0]
+    r = render_image(model, grid, fcfg.march, f0.K, refined[0], *f0.hw, backend=fcfg.backend)
+    assert res["poses_to_field_world"] is True and res["frames"][0] == f0.name
+    assert res["per_frame_psnr"][0] == pytest.approx(psnr(np.clip(r["rgb"], 0, 1), f0.rgb.astype(np.float32) / 255.0),
+                                                     abs=1e-6)
