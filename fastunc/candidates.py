@@ -313,18 +313,16 @@ def run_candidates(run_dir, cfg: CandidateConfig, out=None) -> tuple[CandidateSe
     Returns:
         ``(candidate set, path written)``.
     """
-    from .fit import load_run, run_train_poses
-    from .scene import load_scene
+    from .fit import load_run, train_cameras
 
     cfg.validate()
     model, grid, fcfg, ck = load_run(run_dir)
     for key in ("image_hw", "K", "train_frames"):
         if key not in ck:
             raise ValueError(f"{run_dir}: checkpoint lacks {key!r} (made by an older fastunc fit); refit the run")
-    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
-    train_c2w = run_train_poses(ck, scene.names, np.stack([f.c2w for f in scene.frames]))  # refined if it was
+    train_names, _, train_c2w = train_cameras(fcfg, ck)  # the refined cameras if the run refined them
     cands = make_candidates(grid, train_c2w, np.asarray(ck["K"]), tuple(ck["image_hw"]), cfg,
-                            train_names=scene.names, backend=fcfg.backend)
+                            train_names=train_names, backend=fcfg.backend)
     out = Path(out) if out is not None else Path(run_dir) / "candidates.txt"
     write_poses(out, cands.c2w, cands.names)
     atomic_write_json(out.with_suffix(".json"), {"run": str(run_dir), "config": asdict(cfg), **cands.summary()})

@@ -333,6 +333,16 @@ def run_train_poses(ck: dict, names: list[str], c2w_N44: np.ndarray) -> np.ndarr
     return pc.refined(torch.from_numpy(np.array(c2w_N44, dtype=np.float64)), sel).numpy()
 
 
+def train_cameras(fcfg: "FitConfig", ck: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """A fit run's training frames: ``(names, scene poses [N, 4, 4], the cameras it trained with
+    [N, 4, 4])`` — the two pose sets are the same unless the run refined its cameras."""
+    from .scene import load_scene
+
+    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
+    own = np.stack([f.c2w for f in scene.frames])
+    return scene.names, own, run_train_poses(ck, scene.names, own)
+
+
 def transfer_to_world(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, to: str) -> np.ndarray | None:
     """Cameras moved between the scene's world and the field's own, for a fit that refined its cameras.
 
@@ -349,15 +359,12 @@ def transfer_to_world(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, to: str)
         [M, 4, 4] float64, or ``None`` when the fit did not refine its cameras (one world).
     """
     from .poses import transfer_poses
-    from .scene import load_scene
 
     if to not in ("scene", "field"):
         raise ValueError(f"transfer_to_world: to must be 'scene' or 'field', got {to!r}")
     if "poses" not in ck:
         return None
-    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
-    own = np.stack([f.c2w for f in scene.frames])
-    refined = run_train_poses(ck, scene.names, own)
+    _, own, refined = train_cameras(fcfg, ck)
     src, dst = (refined, own) if to == "scene" else (own, refined)
     out = transfer_poses(c2w_M44, src, dst)
     shift = np.linalg.norm(out[:, :3, 3] - np.asarray(c2w_M44)[:, :3, 3], axis=1)
