@@ -41,12 +41,19 @@ class EvalConfig:
     split: str = "test"  # held-out split of the run's scene
     max_frames: int = 50  # evenly spaced subset of the split (0 = all)
     ause_steps: int = 100  # sparsification fractions
-    json: str | None = None  # output JSON (default RUN/eval/eval_<split>.json)
+    json: str | None = None  # output JSON (default RUN/eval/eval_<split>.json); its pictures go beside it
     seed: int = 0  # random-ordering baseline
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
-    """Evaluate a fit run on a held-out split; writes JSON and a sparsification plot."""
+    """Evaluate a fit run on a held-out split; writes JSON, a sparsification plot and a preview of the first frame.
+
+    By default they are ``RUN/eval/eval_<split>.json``, ``sparsification_<split>.png`` and
+    ``<split>_first_frame.png``; with ``cfg.json`` = ``DIR/NAME.json`` they are that file,
+    ``DIR/NAME_sparsification.png`` (and .pdf) and ``DIR/NAME_first_frame.png`` (so an evaluation written elsewhere
+    leaves the run's own pictures alone). The result dict names all three.
+    """
+    json_path, sparsification_png, first_png = _outputs(cfg)  # a bad --json fails before any work
     model, grid, fcfg, ck = load_run(cfg.run)
     frames = load_spaced(fcfg.scene, cfg.split, cfg.max_frames, downscale=fcfg.downscale)  # only those are read
     field_c2w = transfer_to_world(fcfg, ck, np.stack([f.c2w for f in frames]), "field")  # None: one world
@@ -55,7 +62,6 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
     pool = {k: [] for k in ("ce", "cv", "de", "dv")}
     abs_err, abs_err_med = [], []
-    out_dir = Path(cfg.run) / "eval"
     t0 = time.perf_counter()
     for i, f in enumerate(progress_bar(frames, desc=f"eval {cfg.split}", unit="frame", disable=not progress)):
         H, W = f.hw
@@ -88,7 +94,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         pool["de"].append(de[subd]); pool["dv"].append(dv[subd])
         if i == 0:
             d = f.depth[f.valid]
-            atomic_write_png(out_dir / f"{cfg.split}_first_frame.png",
+            atomic_write_png(first_png,
                              preview_panel(r, f, (float(d.min()), float(d.max())) if d.size else (0.0, 5.0)))
     seconds = time.perf_counter() - t0
     abs_all = np.concatenate(abs_err)
@@ -115,11 +121,23 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                "oracle (true error)": np.mean(curves[f"{kind}_oracle"], 0), "random": np.ones_like(fr)}
               for kind in ("color", "depth") if curves[kind]}
     if panels:
-        plot_sparsification(out_dir / f"sparsification_{cfg.split}.png", fr, panels)
-    json_path = Path(cfg.json) if cfg.json else out_dir / f"eval_{cfg.split}.json"
+        plot_sparsification(sparsification_png, fr, panels)
+        res["sparsification_png"] = str(sparsification_png)
+    res["first_frame_png"] = str(first_png)
     atomic_write_json(json_path, res)
     res["json"] = str(json_path)
     return res
+
+
+def _outputs(cfg: EvalConfig) -> tuple[Path, Path, Path]:
+    """``(JSON, sparsification plot, first-frame preview)`` paths of an evaluation (see :func:`evaluate`)."""
+    if not cfg.json:
+        out = Path(cfg.run) / "eval"
+        return out / f"eval_{cfg.split}.json", out / f"sparsification_{cfg.split}.png", out / f"{cfg.split}_first_frame.png"
+    j = Path(cfg.json)
+    if j.suffix != ".json":
+        raise ValueError(f"--json {j}: expected a path ending in .json")
+    return j, j.with_name(f"{j.stem}_sparsification.png"), j.with_name(f"{j.stem}_first_frame.png")
 
 
 def _abs_stats(err: np.ndarray, prefix: str) -> dict:
@@ -149,5 +167,6 @@ def register_cli(sub) -> None:
     p.add_argument("run", help="fit run folder")
     p.add_argument("--split", default="test", help="held-out split (default test)")
     p.add_argument("--max-frames", type=int, default=50, help="evenly spaced subset (0 = all; default 50)")
-    p.add_argument("--json", help="output JSON (default RUN/eval/eval_<split>.json)")
+    p.add_argument("--json", help="output JSON (default RUN/eval/eval_<split>.json); the plot and the first frame's "
+                   "preview go beside it as NAME_sparsification.png and NAME_first_frame.png")
     p.set_defaults(func=_cli)

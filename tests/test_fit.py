@@ -55,6 +55,17 @@ def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
     assert res["depth_median_m"] <= res["depth_p95_m"] and res["depth_median_m"] <= 2 * res["depth_mae_m"]
     assert (out / "eval" / "sparsification_test.png").is_file()
     assert json.loads((out / "eval" / "eval_test.json").read_text())["n_frames"] == 3
+    assert res["sparsification_png"] == str(out / "eval" / "sparsification_test.png")
+    # an evaluation written elsewhere puts its pictures beside its JSON and leaves the run's alone
+    own = {p.name: p.stat().st_mtime_ns for p in (out / "eval").iterdir()}
+    other = tmp_path / "elsewhere" / "ev.json"
+    res2 = evaluate(EvalConfig(run=str(out), split="train", max_frames=2, json=str(other)), progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "eval").iterdir()} == own
+    assert sorted(p.name for p in other.parent.iterdir()) == ["ev.json", "ev_first_frame.png", "ev_sparsification.pdf",
+                                                             "ev_sparsification.png"]
+    assert res2["first_frame_png"] == str(other.parent / "ev_first_frame.png") and res2["n_frames"] == 2
+    with pytest.raises(ValueError, match="ending in .json"):
+        evaluate(EvalConfig(run=str(out), json=str(tmp_path / "ev.txt")), progress=False)
 
 
 def test_resume_ends_where_an_uninterrupted_run_ends(tiny_scene, tmp_path):
