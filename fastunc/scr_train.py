@@ -288,7 +288,8 @@ def extra_source(entry: str | Path) -> tuple[Path, list[str] | None]:
 
     An entry is either a render-stage folder (all its views) or a selection file written by
     ``fastunc select`` (``*.json`` with ``render_dir`` — relative paths are relative to the file's
-    folder — and ``selected_frames``, the chosen view names).
+    folder — and ``selected_frames``, the chosen view names). A selection file copied away from its
+    render folder falls back to its ``render_dir_abs`` (the absolute path it was written with).
     """
     p = Path(entry)
     if p.is_dir() or p.suffix != ".json":
@@ -298,7 +299,13 @@ def extra_source(entry: str | Path) -> tuple[Path, list[str] | None]:
         raise ValueError(f"--extra {p}: not a selection file of `fastunc select` (needs render_dir and "
                          "selected_frames)")
     root = Path(sel["render_dir"])
-    return (root if root.is_absolute() else p.parent / root), [str(n) for n in sel["selected_frames"]]
+    root = root if root.is_absolute() else p.parent / root
+    if not root.is_dir() and sel.get("render_dir_abs") and Path(sel["render_dir_abs"]).is_dir():
+        root = Path(sel["render_dir_abs"])
+    if not root.is_dir():
+        raise FileNotFoundError(f"--extra {p}: its render folder {sel['render_dir']!r} is not found relative to "
+                                f"{p.parent}" + (f" nor at {sel['render_dir_abs']}" if sel.get("render_dir_abs") else ""))
+    return root, [str(n) for n in sel["selected_frames"]]
 
 
 def _render_factor(render_hw: tuple[int, int], hw: tuple[int, int] | None, root: Path) -> int:

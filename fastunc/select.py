@@ -50,7 +50,8 @@ Two steps, on the output of ``fastunc render`` (a frames-layout folder with ``su
 
 Output (default ``RENDER_DIR/selection-<policy>.json`` / ``.csv`` / ``.png``)::
 
-    selection-<policy>.json  render_dir (relative to the file's folder), scr_run, policy, k, config,
+    selection-<policy>.json  render_dir (relative to the file's folder), render_dir_abs (the same,
+                             absolute: used when the file was copied elsewhere), scr_run, policy, k, config,
                              selected_frames (names, in rank order), counts, and one row per view:
                              index, frame, pose_id, status (selected | scored | pruned), reasons,
                              reason, score, reliable_fraction, rank (by score, 1 = highest), and
@@ -287,7 +288,7 @@ def run_select(cfg: SelectConfig) -> dict:
     counts = {"views": len(views), "scored": len(scores), "selected": len(chosen),
               "pruned": {r: sum(v["reason"] == r for v in views) for r in PRUNE_REASONS}}
     sel_scores = [scores[n] for n in chosen]
-    result = {"render_dir": rel_root, "scr_run": str(cfg.scr_run), "policy": cfg.policy, "k": cfg.k,
+    result = {"render_dir": rel_root, "render_dir_abs": str(root.resolve()), "scr_run": str(cfg.scr_run), "policy": cfg.policy, "k": cfg.k,
               "config": asdict(cfg), "selected_frames": chosen, "counts": counts,
               "score_range": {"scored": [min(scores.values(), default=math.nan), max(scores.values(), default=math.nan)],
                               "selected": [min(sel_scores, default=math.nan), max(sel_scores, default=math.nan)]},

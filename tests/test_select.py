@@ -171,6 +171,17 @@ def test_run_select_picks_expected_views(render_dir, fake_net, tmp_path, policy,
     assert root.resolve() == render_dir.resolve() and chosen == res["selected_frames"]
     views = load_render_views(root, np.zeros(3), TrainConfig(scene=""), names=chosen)
     assert [v.name for v in views] == chosen
+    # copied one folder deeper, its relative render_dir misses; the absolute one still finds the views
+    moved = tmp_path / "a" / "b" / "copy.json"
+    moved.parent.mkdir(parents=True)
+    moved.write_text(out.read_text())
+    assert not (moved.parent / on_disk["render_dir"]).is_dir()
+    root2, chosen2 = extra_source(moved)
+    assert root2.resolve() == render_dir.resolve() and chosen2 == chosen
+    lost = dict(on_disk, render_dir_abs=str(tmp_path / "gone"))
+    moved.write_text(json.dumps(lost))
+    with pytest.raises(FileNotFoundError, match="copy.json: its render folder"):
+        extra_source(moved)
 
 
 def test_random_policy_is_seeded(render_dir, fake_net, tmp_path):
