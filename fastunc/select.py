@@ -284,11 +284,12 @@ def run_select(cfg: SelectConfig) -> dict:
         log.warning("select: only %d views survived pruning, fewer than k = %d: all are kept", len(chosen), cfg.k)
 
     out = cfg.out_path()
-    rel_root = os.path.relpath(root.resolve(), out.resolve().parent)
+    abs_root = root.resolve()
+    rel_root = os.path.relpath(abs_root, out.resolve().parent)
     counts = {"views": len(views), "scored": len(scores), "selected": len(chosen),
               "pruned": {r: sum(v["reason"] == r for v in views) for r in PRUNE_REASONS}}
     sel_scores = [scores[n] for n in chosen]
-    result = {"render_dir": rel_root, "render_dir_abs": str(root.resolve()), "scr_run": str(cfg.scr_run), "policy": cfg.policy, "k": cfg.k,
+    result = {"render_dir": rel_root, "render_dir_abs": str(abs_root), "scr_run": str(cfg.scr_run), "policy": cfg.policy, "k": cfg.k,
               "config": asdict(cfg), "selected_frames": chosen, "counts": counts,
               "score_range": {"scored": [min(scores.values(), default=math.nan), max(scores.values(), default=math.nan)],
                               "selected": [min(sel_scores, default=math.nan), max(sel_scores, default=math.nan)]},

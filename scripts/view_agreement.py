@@ -33,7 +33,6 @@ import numpy as np
 from fastunc.bench import machine_info
 from fastunc.geometry import color_agreement
 from fastunc.io import atomic_write_json
-from fastunc.poses import nearest_poses
 from fastunc.scene import load_scene
 from fastunc.scr_train import extra_source, load_frames, nearest_frames
 from fastunc.tsdf import fuse_tsdf
@@ -43,12 +42,12 @@ def view_rows(views, real, tsdf, tols, n_frames: int, region: int) -> list[dict]
     """One row per view: ``name``, ``region`` (nearest real frame's index // region), ``nearest_m`` (its
     camera-centre distance), ``seen`` (share of the view's pixels some of its ``n_frames`` nearest real
     frames see) and ``agree`` ({tol: share of the seen pixels whose colour agrees})."""
-    poses = np.stack([f.c2w for f in real])
     rows = []
     for v in views:
         depth = tsdf.raycast(v.K, v.c2w, *v.rgb.shape[:2])
-        others = [(o.rgb, o.depth, o.K, o.c2w) for o in nearest_frames(real, v.c2w, n_frames)]
-        near = real[nearest_poses(poses, v.c2w, 1)[0]]
+        near_frames = nearest_frames(real, v.c2w, n_frames)  # nearest first
+        others = [(o.rgb, o.depth, o.K, o.c2w) for o in near_frames]
+        near = near_frames[0]
         agree = {}
         for tol in tols:
             seen, ok = color_agreement(v.rgb, depth, v.K, v.c2w, others, tol=tol)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fastunc.demo_scene import demo_intrinsics, demo_trajectories, make_demo_room, render_view
+from fastunc.poses import nearest_poses
 from fastunc.tsdf import fuse_tsdf
 
 _SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -39,7 +40,7 @@ def test_exact_views_agree_and_a_view_posed_off_does_not():
     assert good["agree"]["0.2"] >= good["agree"]["0.05"]  # a looser tolerance agrees at least as often
     nearest = int(np.argmin([np.linalg.norm(f.c2w[:3, 3] - test[0][:3, 3]) for f in real]))
     assert good["nearest_m"] == pytest.approx(np.linalg.norm(real[nearest].c2w[:3, 3] - test[0][:3, 3]), abs=0.05)
-    assert good["region"] == va.frame_index(real[va.nearest_poses(np.stack([f.c2w for f in real]), test[0], 1)[0]].name) // 100
+    assert good["region"] == va.frame_index(real[nearest_poses(np.stack([f.c2w for f in real]), test[0], 1)[0]].name) // 100
     md = va.table({"demo": rows}, (0.05, 0.2), 100)
     assert len(md.splitlines()) == 3 + len({r["region"] for r in rows})  # header, rule, "all", one per region
     assert "| demo | all | 2 |" in md
