@@ -105,11 +105,10 @@ def main(argv=None) -> int:
         ap.error("--frames, --region, --every, --downscale must be >= 1 and every --tol > 0")
     real = load_frames(args.scene, args.split, args.every, args.downscale)
     tsdf = fuse_tsdf(real, progress=True)
-    sets = {}
+    sets, hw = {}, real[0].hw
     for name, path in specs.items():
         root, names = extra_source(path)
         views = load_scene(root, names=names).frames
-        hw = real[0].hw
         if views and views[0].hw != hw:
             ap.error(f"--views {name}: views are {views[0].hw[1]}x{views[0].hw[0]}, the real frames "
                      f"{hw[1]}x{hw[0]}; render at the training resolution")
