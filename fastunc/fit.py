@@ -39,6 +39,7 @@ one would.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import math
@@ -97,9 +98,14 @@ class FitConfig:
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
     distortion: float = 0.0  # weight of the Mip-NeRF 360 distortion loss (0 = off; docs/BENCHMARKS.md)
-    appearance: str = "none"  # "none" or "affine": a colour transform per training frame (module docstring)
+    # Real captures (SLAM / KinectFusion poses off by cm, auto exposure) are the default: camera refinement and a
+    # per-frame affine colour transform together turn RedKitchen's ds2 views from losing to winning (every 4th:
+    # -2.7 -> +2.7 points under 5 cm/5°; every 16th: +8.1; docs/RESULTS.md).  A synthetic scene with exact poses
+    # and one exposure is better plain (the demo: -0.8 dB test PSNR, the views' median gain -0.27 -> -0.09 cm),
+    # so the demo preset turns both off (fastunc.pipeline.DEMO_SETTINGS).
+    appearance: str = "affine"  # "none" or "affine": a colour transform per training frame (module docstring)
     appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
-    pose_refine: bool = False  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)
+    pose_refine: bool = True  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)
     pose_lr: float = 1e-3  # its peak Adam learning rate (radians and metres; same warm-up and decay as lr)
     pose_reg: float = 1e-2  # weight of the corrections' squared size
     pose_warmup: int = 200  # corrections frozen for the first steps (the young field's gradients only add noise)
@@ -757,8 +763,9 @@ def register_cli(sub) -> None:
     p.add_argument("--backend", choices=["taichi", "torch"])
     p.add_argument("--appearance", choices=APPEARANCES,
                    help=f"per-frame colour transform (default {FitConfig.appearance}; module docstring)")
-    p.add_argument("--pose-refine", action="store_true", default=None,
-                   help="optimise a camera correction per training frame (module docstring)")
+    p.add_argument("--pose-refine", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"optimise a camera correction per training frame (default {'on' if FitConfig.pose_refine else 'off'}; "
+                        "--no-pose-refine for exact poses, e.g. synthetic scenes; module docstring)")
     p.add_argument("--distortion", type=float,
                    help=f"weight of the distortion loss (default {FitConfig.distortion}; module docstring)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")

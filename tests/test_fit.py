@@ -94,9 +94,9 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_scene, tmp_path,
     real = fitmod.unerf_loss
     calls = {"n": 0}
 
-    def poisoned(out, rgb, t, cfg):
+    def poisoned(out, rgb, t, cfg, **kw):
         calls["n"] += 1
-        loss, stats = real(out, rgb, t, cfg)
+        loss, stats = real(out, rgb, t, cfg, **kw)
         if calls["n"] > 30:
             stats["loss"] = float("nan")
             loss = loss * float("nan")
