@@ -247,7 +247,18 @@ def _stage_fit(fc, run: Path) -> dict:
 
     s = fit(fc, resume=(run / "fit" / "checkpoint.pt").is_file())
     return {"iters": s["iters"], "train_seconds": s["train_seconds"], "train_frames": s["train_frames"],
-            "image_hw": s["image_hw"], "psnr": s["final"].get("psnr"), "depth_mae_m": s["final"].get("depth_mae_m")}
+            "image_hw": s["image_hw"], "psnr": s["final"].get("psnr"), "depth_mae_m": s["final"].get("depth_mae_m"),
+            "appearance": fc.appearance, "pose_refinement": s.get("pose_refinement")}
+
+
+def _fit_extras(f: dict) -> str:
+    """The report's note on the fit's per-frame settings: colour transforms, and how far the cameras moved."""
+    out = "; per-frame colour transform" if f.get("appearance") == "affine" else ""
+    if f.get("pose_refinement"):
+        m = f["pose_refinement"]
+        out += (f"; cameras refined: moved {m['mean_cm']:.1f} cm (max {m['max_cm']:.1f}), {m['mean_deg']:.2f}° "
+                f"(max {m['max_deg']:.2f}) on average; views are posed in the scene's world")
+    return out
 
 
 def _stage_candidates(cc, run: Path) -> dict:
@@ -574,7 +585,7 @@ def _report_md(r: dict) -> str:
         f"- few-view: every K-th training frame, K = {c['every']}; image downscale {c['downscale']}",
         f"- U-NeRF: {f.get('train_frames')} frames at {f.get('image_hw', ['?', '?'])[1]}x{f.get('image_hw', ['?', '?'])[0]}, "
         f"{f.get('iters')} iterations, train PSNR {f.get('psnr') or math.nan:.2f} dB, depth MAE "
-        f"{100 * (f.get('depth_mae_m') or math.nan):.1f} cm",
+        f"{100 * (f.get('depth_mae_m') or math.nan):.1f} cm{_fit_extras(f)}",
         f"- candidates: {cand.get('n')} poses from {cand.get('proposals')} proposals (rejected {cand.get('rejected')}); "
         f"rendered at {ren.get('image_hw', ['?', '?'])[1]}x{ren.get('image_hw', ['?', '?'])[0]}",
         f"- selection ({sel['policy']} policy, k = {sel['k']}): {sel['counts']['selected']} of "

@@ -27,7 +27,7 @@ and resumes.  ``--engine serial`` (or no Ray) runs the same units one after anot
 
     python scripts/reproduce_tables.py --demo --out runs/tables-demo             # ~25 min, 3 seeds
     python scripts/reproduce_tables.py --scene ../shared/data/7scenes-redkitchen \\
-        --out runs/tables-redkitchen --seeds 1                                    # ~90 min
+        --out runs/tables-redkitchen --seeds 3                                    # ~5 h
 
 ``--config FILE`` (as ``fastunc pipeline --config``) lays pipeline settings over the preset's
 (``DEMO_SETTINGS`` for ``--demo``, :data:`SCENE_SETTINGS` otherwise).
@@ -53,15 +53,13 @@ from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, en
                            run_units)
 from fastunc.threads import resolve_threads
 
-#: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2), sized so the base
-#: pipeline fits the issue's 60 minutes on two cores: fit 1500 steps (~8 min), 200 candidates
-#: (~5 min of rendering), E-SCRNet 2000 steps (~13 min), finetuning and control 1000 steps each.
-SCENE_SETTINGS: dict = {
-    "every": 4, "k": 100, "downscale": 2,
-    "fit": {"iters": 1500},
-    "scr": {"steps": 2000, "ckpt_every": 250},
-    "finetune": {"lr": 5e-4, "steps": 1000, "ckpt_every": 250},
-}
+#: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2): the pipeline's own defaults
+#: (U-NeRF 1200 steps with camera refinement and per-frame colour; 200 candidates, k = 100; E-SCRNet 4500
+#: steps of 32 half-side crops, on its plateau; finetuning and the control 1500 steps each), so the base is
+#: exactly ``fastunc pipeline SCENE --every 4 --downscale 2`` (a finished one copied into OUT/pipeline is
+#: reused as it is).  Two cores: ~70 min for that base, ~20 min per two finetuning rows side by side, ~60 min
+#: per SCRNet (docs/BENCHMARKS.md).
+SCENE_SETTINGS: dict = {"every": 4, "k": 100, "downscale": 2}
 #: "No pruning": every candidate may be selected and every rendered pixel is trained on (κ = 1).
 _NO_PRUNE_SELECT = {"z_min": 0.0, "max_depth_var": 1e12, "max_color_var": 1e12, "prune_out_of_bounds": False,
                     "min_reliable_fraction": 0.0, "pixel_max_color_var": 1e12, "pixel_max_depth_var": 1e12,
@@ -200,8 +198,9 @@ class Reproduction:
 
     def units(self) -> list[Unit]:
         """Every unit of the tables with what it reads, in the order a serial run does them: the base
-        pipeline's stages (after the demo scene), Table V's localizations of the base E-SCRNet, then
-        per seed the finetuning rows (each after its selection) and, with seed 0, the SCRNets."""
+        pipeline's stages (after the demo scene), Table V's localizations of the base E-SCRNet, ours and
+        the control for seeds 1 .. N−1 (seed 0's are the pipeline's), the other finetuning rows seed
+        after seed (each after its selection), then the SCRNets."""
         configs = stage_configs(self.cfg)
         scr, ft, sel_cfg, lc = configs["scr"], configs["finetune"], configs["select"], configs["localize"]["real"]
         after = ("scene",) if self.demo else ()
@@ -213,35 +212,35 @@ class Reproduction:
                               deps=("scr",), cpus=resolve_threads(lc.threads), memory_gb=MEMORY_GB["localize"]))
         rows = self.out / "rows"
         names = {u.name for u in units}
-        # Tables III / IV: the other finetuning rows, seed 0 first (all rows), then the further seeds
-        for seed in range(self.seeds):
-            for name, (policy, pruned) in FINETUNE_ROWS.items():
-                if seed == 0 and name in ("high", "control"):
-                    continue  # the base pipeline's
-                if name == "control" and not self.cfg.control:
-                    continue
-                tag = f"{name}-s{seed}"
-                extra, deps = [], ["scr"]
-                if policy is not None:
-                    sel_file = rows / f"select-{name}-s{seed}.json" if policy == "random" else rows / f"select-{name}.json"
-                    sel = f"select {sel_file.stem}"
-                    if sel not in names:  # one selection per policy (per seed for random): the first row makes it
-                        sc = dataclasses.replace(sel_cfg, policy=policy, seed=seed, out=str(sel_file), previews=True,
-                                                 **({} if pruned else _NO_PRUNE_SELECT))
-                        units.append(Unit(sel, _select_unit, (sc, name), deps=("render", "scr"), cpus=resolve_threads(sc.threads),
-                                          memory_gb=MEMORY_GB["select"]))
-                        names.add(sel)
-                    extra, deps = [str(sel_file)], deps + [sel]
-                tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
-                                         **({} if pruned else _NO_PRUNE_TRAIN))
-                units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
-                                  deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
-            if seed == 0:
-                # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
-                for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
-                    tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
-                    units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
-                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
+        # Tables III / IV: the method's own comparison first (ours and the control, every seed), then the
+        # other rows seed after seed, then the SCRNets: an interrupted run has the comparison's seeds first
+        order = [(seed, name) for seed in range(1, self.seeds) for name in ("high", "control")]
+        order += [(seed, name) for seed in range(self.seeds) for name in FINETUNE_ROWS if name not in ("high", "control")]
+        for seed, name in order:
+            policy, pruned = FINETUNE_ROWS[name]
+            if name == "control" and not self.cfg.control:
+                continue
+            tag = f"{name}-s{seed}"
+            extra, deps = [], ["scr"]
+            if policy is not None:
+                sel_file = rows / f"select-{name}-s{seed}.json" if policy == "random" else rows / f"select-{name}.json"
+                sel = f"select {sel_file.stem}"
+                if sel not in names:  # one selection per policy (per seed for random): the first row makes it
+                    sc = dataclasses.replace(sel_cfg, policy=policy, seed=seed, out=str(sel_file), previews=True,
+                                             **({} if pruned else _NO_PRUNE_SELECT))
+                    units.append(Unit(sel, _select_unit, (sc, name), deps=("render", "scr"), cpus=resolve_threads(sc.threads),
+                                      memory_gb=MEMORY_GB["select"]))
+                    names.add(sel)
+                extra, deps = [str(sel_file)], deps + [sel]
+            tc = dataclasses.replace(ft, out=str(rows / tag), seed=seed, extra=extra,
+                                     **({} if pruned else _NO_PRUNE_TRAIN))
+            units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
+                              deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
+        # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
+        for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
+            tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
+            units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
+                              cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
         return units
 
     def on_done(self, unit: Unit, result, info: dict) -> None:

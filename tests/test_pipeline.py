@@ -84,6 +84,9 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert all(s["seconds"] > 0 for s in report["stages"])
     md = (out / "report.md").read_text()
     assert "| E-SCRNet finetuned |" in md and "Wall time per stage" in md
+    # the fit's defaults (real captures) are in the report: colour transforms and how far the cameras moved
+    moved = json.loads((out / "fit" / "metrics.json").read_text())["pose_refinement"]
+    assert "per-frame colour transform" in md and f"cameras refined: moved {moved['mean_cm']:.1f} cm" in md
     for f in ("cdf.png", "trajectory.png", "selected_views.png", "learning_curve-median.png", "learning_curve-l1.png"):
         assert (out / "figures" / f).is_file(), f
     # the method's own comparison, from the localization summaries
