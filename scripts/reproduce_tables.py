@@ -91,6 +91,44 @@ def aggregate(per_seed: list[dict]) -> dict:
     return out
 
 
+def paired_differences(a: list[dict], b: list[dict], keys) -> dict:
+    """Per-seed differences ``a − b`` of each summary key, seeds paired by index (a seed missing the key
+    on either side is left out): ``{key: {"per_seed": [...], "mean": m, "std": s}}`` (std ddof 0; NaN
+    when no seed pairs)."""
+    out = {}
+    for key in keys:
+        d = np.array([x[key] - y[key] for x, y in zip(a, b) if key in x and key in y], np.float64)
+        out[key] = {"per_seed": d.tolist(), "mean": float(d.mean()) if d.size else float("nan"),
+                    "std": float(d.std()) if d.size else float("nan")}
+    return out
+
+
+#: The method's comparison in the tables: (summary key, label, digits)
+COMPARED = (("median_t_cm", "median (cm)", 2), ("acc_5cm_5deg", "% < 5 cm, 5°", 1),
+            ("acc_10cm_10deg", "% < 10 cm, 10°", 1), ("mean_coord_l1_m", "coord L1 (m)", 3))
+
+
+def comparison_lines(rows: dict) -> list[str]:
+    """Ours − the same-steps control per seed (issue 12's protocol) and the plateau check (the control's
+    move of the base's median), from ``rows`` as in ``tables.json``; [] before a seed has both arms."""
+    diff = paired_differences(rows.get("high", []), rows.get("control", []), [k for k, *_ in COMPARED])
+    if not diff["median_t_cm"]["per_seed"]:
+        return []
+    out = ["", "## The method's own comparison: ours − the same-steps control", "",
+           "| | seeds | " + " | ".join(label for _, label, _ in COMPARED) + " |",
+           "| --- | ---: |" + " ---: |" * len(COMPARED),
+           f"| ours − control, mean ± std | {len(diff['median_t_cm']['per_seed'])} | "
+           + " | ".join(f"{diff[k]['mean']:+.{d}f} ± {diff[k]['std']:.{d}f}" for k, _, d in COMPARED) + " |",
+           "| per seed | | " + " | ".join(", ".join(f"{v:+.{d}f}" for v in diff[k]["per_seed"]) for k, _, d in COMPARED)
+           + " |"]
+    base = rows.get("escrnet", [{}])[0].get("median_t_cm")
+    moved = [c["median_t_cm"] - base for c in rows.get("control", []) if base is not None and "median_t_cm" in c]
+    if moved:
+        out += ["", "Plateau check: the control's real-only steps moved the base's median by "
+                + ", ".join(f"{m:+.2f}" for m in moved) + " cm (per seed; near 0 = the base had converged)."]
+    return out
+
+
 def _cell(agg: dict, key: str, digits: int) -> str:
     m, s, n = agg[key]
     if n == 0:
@@ -132,6 +170,7 @@ def tables_markdown(res: dict) -> str:
                         (f"+ novel views (top-{k} of all candidates, no pruning, κ = 1)", "noprune"),
                         ("+ novel views + pruning (ours)", "high")):
         out.append(line(label, name, (acc, med, mean, l1), seeds=True))
+    out += comparison_lines(rows)
     out += ["", f"## Table III-style: selection policy, same k = {k}", "",
             "| policy | seeds | median (cm, °) | mean (cm, °) | coord L1 (m) | % < 5 cm, 5° |",
             "| --- | ---: | ---: | ---: | ---: | ---: |"]

@@ -40,7 +40,7 @@ from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_cu
 from fastunc.select import SelectConfig, run_select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_tables import aggregate, localize_once, train_once  # noqa: E402  (the tables' units, shared)
+from reproduce_tables import aggregate, localize_once, paired_differences, train_once  # noqa: E402  (the tables' units, shared)
 
 ARMS = ("control", "views")
 #: (summary key, label, digits, better when lower)
@@ -89,12 +89,7 @@ def arm_config(base: str, base_tc: dict, arm: str, seed: int, steps: int, lr: fl
 def summarize(base: dict, arms: dict[str, list[dict]]) -> dict:
     """Means ± std per arm and the per-seed differences views − control (seeds paired by index)."""
     agg = {arm: aggregate(v) for arm, v in arms.items() if v}
-    n = min(len(arms.get("views", [])), len(arms.get("control", [])))
-    diff = {}
-    for key, *_ in SHOWN:
-        d = np.array([arms["views"][i][key] - arms["control"][i][key] for i in range(n)], np.float64)
-        diff[key] = {"per_seed": d.tolist(), "mean": float(d.mean()) if n else float("nan"),
-                     "std": float(d.std()) if n else float("nan")}
+    diff = paired_differences(arms.get("views", []), arms.get("control", []), [key for key, *_ in SHOWN])
     plateau = np.array([c["median_t_cm"] - base["median_t_cm"] for c in arms.get("control", [])], np.float64)
     return {"aggregate": agg, "views_minus_control": diff,
             "plateau_check_cm": {"per_seed": plateau.tolist(),

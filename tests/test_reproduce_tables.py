@@ -42,6 +42,21 @@ def test_tables_markdown_rows_and_missing_rows():
     assert "SCRNet, all 40 training frames" in md and "k = 7" in md
 
 
+def test_tables_markdown_gives_the_method_comparison_per_seed():
+    """Ours − control paired by seed (a seed with one arm missing is left out) and the plateau check."""
+    res = {"scene": "s", "info": {"k": 7},
+           "rows": {"escrnet": [_summary(6.0)], "high": [_summary(4.0, acc=70.0), _summary(4.5, acc=60.0), {}],
+                    "control": [_summary(5.0, acc=62.0), _summary(5.0, acc=56.0), _summary(5.5)]}}
+    md = rt.tables_markdown(res)
+    assert "## The method's own comparison" in md
+    assert "| ours − control, mean ± std | 2 | -0.75 ± 0.25 | +6.0 ± 2.0 |" in md
+    assert "| per seed | | -1.00, -0.50 | +8.0, +4.0 |" in md
+    assert "moved the base's median by -1.00, -1.00, -0.50 cm" in md
+    d = rt.paired_differences([_summary(1.0)], [], ["median_t_cm"])  # nothing pairs
+    assert d["median_t_cm"]["per_seed"] == [] and math.isnan(d["median_t_cm"]["mean"])
+    assert "own comparison" not in rt.tables_markdown({"scene": "s", "info": {}, "rows": {"high": [_summary(4.0)]}})
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return make_demo_scene(tmp_path_factory.mktemp("rt") / "scene", width=64, height=48, n_train=12, n_test=3,
