@@ -37,8 +37,7 @@ Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): t
 :class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localize.LocalizeConfig`).
 Paths and the fields the pipeline sets itself (scene, out, every, downscale, extra, init, ...) are
 refused in the tables.  Command-line flags override the file.  Unless set, the candidate count is
-``2 k``, finetuning (and the control) takes a third of the ``[scr]`` steps (4500 → 1500, the arms
-measured on RedKitchen), and the selection's pixel
+``2 k``, finetuning (and the control) takes half the ``[scr]`` steps, and the selection's pixel
 thresholds are the finetune stage's (so "reliable" means the same in both).
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
@@ -204,7 +203,7 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = {"steps": max(1, scr.steps // 3), "l1_warmup": 0.0,  # finetuning starts from a trained net
+    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0,  # finetuning starts from a trained net
             **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,

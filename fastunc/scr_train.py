@@ -84,9 +84,10 @@ class TrainConfig:
     extra: list[str] = field(default_factory=list)  # render folders or `fastunc select` files of views to add
     loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
     lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
-    # optimiser steps (the LR schedule spans them): 4500 put RedKitchen's 320×240 base on its plateau (+1500
-    # real-only steps move its median by -0.16 cm; from 3000 steps by -0.6 cm, docs/RESULTS.md); ~40 min on 2 AVX2 cores
-    steps: int = 4500
+    # optimiser steps (the LR schedule spans them); ~30 min at 320×240 on 2 AVX2 cores.  One cycle of 4500 is
+    # worse than 3000 on RedKitchen ds2 (54.0 vs 62.2 % < 5 cm/5°), and 3000 + a second 1500-step cycle (the
+    # pipeline's control) reaches 74.2 %: docs/RESULTS.md, 2026-12-18 ninth session
+    steps: int = 3000
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule
     batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)

@@ -54,11 +54,11 @@ from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, en
 from fastunc.threads import resolve_threads
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2): the pipeline's own defaults
-#: (U-NeRF 1200 steps with camera refinement and per-frame colour; 200 candidates, k = 100; E-SCRNet 4500
-#: steps of 32 half-side crops, on its plateau; finetuning and the control 1500 steps each), so the base is
-#: exactly ``fastunc pipeline SCENE --every 4 --downscale 2`` (a finished one copied into OUT/pipeline is
-#: reused as it is).  Two cores: ~70 min for that base, ~20 min per two finetuning rows side by side, ~60 min
-#: per SCRNet (docs/BENCHMARKS.md).
+#: (U-NeRF 1200 steps with camera refinement and per-frame colour; 200 candidates, k = 100; E-SCRNet 3000
+#: steps of 32 half-side crops; finetuning and the control 1500 steps each), so the base is exactly
+#: ``fastunc pipeline SCENE --every 4 --downscale 2`` (a finished one copied into OUT/pipeline is reused as it
+#: is).  Two cores: ~75 min for that base, ~20 min per two finetuning rows side by side, ~45 min per SCRNet
+#: (docs/BENCHMARKS.md).
 SCENE_SETTINGS: dict = {"every": 4, "k": 100, "downscale": 2}
 #: "No pruning": every candidate may be selected and every rendered pixel is trained on (κ = 1).
 _NO_PRUNE_SELECT = {"z_min": 0.0, "max_depth_var": 1e12, "max_color_var": 1e12, "prune_out_of_bounds": False,

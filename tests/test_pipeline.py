@@ -25,7 +25,7 @@ TINY = {
     # one torch thread: a net this small gains nothing from two, and on a busy machine two threads
     # wait on each other (measured: 4 ms vs 0.5 s per step under load)
     "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "log_every": 10, "threads": 1},
-    "finetune": {},  # a third of the scr steps: 13
+    "finetune": {},  # half the scr steps: 20
     # a 60-step fit renders views far noisier than a real one: view-level pruning off, pixel masks kept
     "select": {"threads": 1, "max_depth_var": 10.0, "max_color_var": 10.0},
     "localize": {"iterations": 200, "threads": 1},
@@ -103,7 +103,7 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     ft = json.loads((out / "finetune" / "config.json").read_text())
     assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
     ctl = json.loads((out / "control" / "config.json").read_text())
-    assert ctl["extra"] == [] and ctl["init"] == str(out / "scr") and ctl["steps"] == ft["steps"] == 13
+    assert ctl["extra"] == [] and ctl["init"] == str(out / "scr") and ctl["steps"] == ft["steps"] == 20
 
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)

@@ -322,7 +322,7 @@ def _tables(out: Path) -> tuple[dict, str]:
 
 @needs_ray
 def test_tables_on_ray_with_a_killed_worker_equal_the_serial_tables(ray_local, scene, tmp_path):
-    # finetuning checkpoints every 5 of its 13 steps, so a worker can die in the middle of it
+    # finetuning checkpoints every 5 of its 20 steps, so a worker can die in the middle of it
     extra = {**TINY, "finetune": {"max_color_var": 10.0, "max_depth_var": 10.0, "min_opacity": 0.0, "ckpt_every": 5}}
 
     def reproduction(out):
