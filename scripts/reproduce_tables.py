@@ -121,7 +121,7 @@ def comparison_lines(rows: dict) -> list[str]:
            + " | ".join(f"{diff[k]['mean']:+.{d}f} ± {diff[k]['std']:.{d}f}" for k, _, d in COMPARED) + " |",
            "| per seed | | " + " | ".join(", ".join(f"{v:+.{d}f}" for v in diff[k]["per_seed"]) for k, _, d in COMPARED)
            + " |"]
-    base = rows.get("escrnet", [{}])[0].get("median_t_cm")
+    base = (rows.get("escrnet") or [{}])[0].get("median_t_cm")
     moved = [c["median_t_cm"] - base for c in rows.get("control", []) if base is not None and "median_t_cm" in c]
     if moved:
         out += ["", "Plateau check: the control's real-only steps moved the base's median by "
