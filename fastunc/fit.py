@@ -99,11 +99,11 @@ class FitConfig:
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
     distortion: float = 0.0  # weight of the Mip-NeRF 360 distortion loss (0 = off; docs/BENCHMARKS.md)
     # Real captures (SLAM / KinectFusion poses off by cm, auto exposure) are the default: camera refinement and a
-    # per-frame affine colour transform together turn RedKitchen's ds2 views from losing to winning (every 4th,
-    # from a two-cycle base: -2.7 -> +2.7 points under 5 cm/5°; from the 3000-step base -5.2 -> -1.4; every 16th:
-    # +8.1; docs/RESULTS.md).  A synthetic scene with exact poses
-    # and one exposure is better plain (the demo: -0.8 dB test PSNR, the views' median gain -0.27 -> -0.09 cm),
-    # so the demo preset turns both off (fastunc.pipeline.DEMO_SETTINGS).
+    # per-frame affine colour transform turn RedKitchen's ds2 views from losing to winning (every 4th from a
+    # two-cycle base -2.7 -> +2.7 points under 5 cm/5°, 5 seeds; from the 3000-step base, seed 0, -5.2 -> -1.4;
+    # every 16th +8.1; docs/RESULTS.md).  A synthetic scene with exact poses and one exposure is better plain (the
+    # demo: -0.8 dB test PSNR, the views' median gain -0.27 -> -0.09 cm), so the demo preset turns both off
+    # (fastunc.pipeline.DEMO_SETTINGS).
     appearance: str = "affine"  # "none" or "affine": a colour transform per training frame (module docstring)
     appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
     pose_refine: bool = True  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)

@@ -122,7 +122,7 @@ def comparison_lines(rows: dict) -> list[str]:
            "| per seed | | " + " | ".join(", ".join(f"{v:+.{d}f}" for v in diff[k]["per_seed"]) for k, _, d in COMPARED)
            + " |"]
     base = (rows.get("escrnet") or [{}])[0].get("median_t_cm")
-    moved = [c["median_t_cm"] - base for c in rows.get("control", []) if base is not None and "median_t_cm" in c]
+    moved = [] if base is None else [c["median_t_cm"] - base for c in rows.get("control", []) if "median_t_cm" in c]
     if moved:
         out += ["", "Plateau check: the control's real-only steps moved the base's median by "
                 + ", ".join(f"{m:+.2f}" for m in moved) + " cm (per seed; near 0 = the base had converged)."]
