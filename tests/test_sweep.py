@@ -41,6 +41,19 @@ def _stamp(seconds, inputs):
     return {"pid": os.getpid(), "start": t0, "end": time.time()}
 
 
+def _meet(folder, me, peer, inputs):
+    """Mark ``me`` as running and wait (up to 60 s) for ``peer`` to run too; ``met``: they overlapped.
+    Unlike comparing two units' wall-clock stamps, this does not depend on how fast a child starts."""
+    t0 = time.time()
+    Path(folder, me).touch()
+    met = False
+    while not met and time.time() - t0 < 60:
+        met = Path(folder, peer).exists()
+        time.sleep(0.02)
+    time.sleep(0.2)  # let the peer see this marker before either ends
+    return {"pid": os.getpid(), "met": met, "start": t0, "end": time.time()}
+
+
 def _dies_once(flag, value, inputs):
     """SIGKILL this worker the first time (``flag`` records the dead worker's pid), then return ``value``."""
     if not os.path.exists(flag):
@@ -199,12 +212,13 @@ def ray_local():
 @needs_ray
 def test_ray_runs_two_workers_at_once_and_retries_a_killed_one(ray_local, tmp_path):
     flag = tmp_path / "killed"
-    units = [Unit("x", _stamp, (1.5,)), Unit("y", _stamp, (1.5,)), Unit("dies", _dies_once, (str(flag), 7)),
+    units = [Unit("x", _meet, (str(tmp_path), "x", "y")), Unit("y", _meet, (str(tmp_path), "y", "x")),
+             Unit("dies", _dies_once, (str(flag), 7)),
              Unit("after", _add, (1,), deps=("dies", "x"))]
     infos = {}
     res = run_units(units, engine="ray", on_done=lambda u, r, info: infos.setdefault(u.name, info))
     x, y = res["x"], res["y"]
-    assert x["pid"] != y["pid"] and x["start"] < y["end"] and y["start"] < x["end"]  # in parallel
+    assert x["pid"] != y["pid"] and x["met"] and y["met"]  # in parallel
     assert x["pid"] != os.getpid()
     assert res["dies"] == 7 and res["after"] == 8
     assert infos["dies"]["pid"] != int(flag.read_text())  # ran again in another worker
@@ -227,12 +241,13 @@ def _threads(inputs):
 def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(tmp_path):
     # x and y are ready together: one core each, at once, in two child processes; "after" waits for both
     # and, alone, gets both cores; the result of every unit reaches its dependants and on_done
-    units = [Unit("x", _stamp, (1.5,), cpus=2), Unit("y", _stamp, (1.5,), cpus=2),
+    units = [Unit("x", _meet, (str(tmp_path), "x", "y"), cpus=2),
+             Unit("y", _meet, (str(tmp_path), "y", "x"), cpus=2),
              Unit("after", _threads, deps=("x", "y"), cpus=2), Unit("sum", _add, (1,), deps=("after",))]
     infos = {}
     res = run_units(units, engine="local", cpus=2, on_done=lambda u, r, info: infos.setdefault(u.name, info))
     x, y = res["x"], res["y"]
-    assert x["pid"] != y["pid"] and x["start"] < y["end"] and y["start"] < x["end"]  # in parallel
+    assert x["pid"] != y["pid"] and x["met"] and y["met"]  # in parallel
     assert os.getpid() not in {x["pid"], y["pid"], res["after"]["pid"]}
     assert infos["x"]["cpus"] == infos["y"]["cpus"] == 1 and infos["after"]["cpus"] == 2
     assert res["after"]["env"] == "2" and res["after"]["torch"] == 2
@@ -265,19 +280,21 @@ def _grower(inputs):
     return seen
 
 
-def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back():
+def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back(tmp_path):
     # 3 cores: the grower starts beside "a" with 1 core and is lent the idle third at once (2); when
     # "a" ends, "b" and "c" become ready together and find one free core: one core lent to the grower
     # comes back (1) so that both start; when they end it is lent all three (its cpus)
     units = [Unit("grower", _grower, cpus=3, grows=True), Unit("a", _stamp, (1.0,)),
-             Unit("b", _stamp, (1.0,), deps=("a",)), Unit("c", _stamp, (1.0,), deps=("a",))]
+             Unit("b", _meet, (str(tmp_path), "b", "c"), deps=("a",)),
+             Unit("c", _meet, (str(tmp_path), "c", "b"), deps=("a",))]
     infos = {}
     res = run_units(units, engine="local", cpus=3, on_done=lambda u, r, info: infos.setdefault(u.name, info))
     seen = res["grower"]  # b and c may end one after the other: 2, 1, (2,) 3
     assert seen[:2] == [2, 1] and seen[-1] == 3 and seen[1:] == sorted(seen[1:]), seen
     assert infos["grower"]["cpus"] == 1 and infos["grower"]["cpus_peak"] == 3
-    b, c = res["b"], res["c"]
-    assert b["start"] < c["end"] and c["start"] < b["end"]  # both ran at once (no core waited for the grower)
+    # both ran at once (no core waited for the grower): each saw the other running, however slowly
+    # its spawned child started
+    assert res["b"]["met"] and res["c"]["met"]
     # a unit that does not grow keeps the count it started with, however many cores fall idle
     res = run_units([Unit("fixed", _threads, cpus=2), Unit("short", _stamp, (0.1,))], engine="local", cpus=2)
     assert res["fixed"]["torch"] == 1
