@@ -203,7 +203,7 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0,  # finetuning starts from a trained net
+    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0, "restart": 0.0,  # from a trained net: one cycle
             **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
@@ -640,7 +640,8 @@ DEMO_SETTINGS: dict = {
     # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the
     # control's steps move its median by +0.03 / -0.06 / -0.13 cm over 3 seeds; 3000 or 3500 steps:
     # -0.1 to -0.5 cm) at 60 % of the FLOPs of 8 x 3000; docs/RESULTS.md, "The demo in (about) ten minutes"
-    "scr": {"steps": 4000, "batch_size": 4, "ckpt_every": 500},
+    # One cycle: the demo's measurements (above and its 3-seed comparison) are of a 4000-step single cycle
+    "scr": {"steps": 4000, "restart": 0.0, "batch_size": 4, "ckpt_every": 500},
     "finetune": {"lr": 5e-4, "steps": 700},  # views and control: same steps, schedule and seed
     "select": {},
     "localize": {},

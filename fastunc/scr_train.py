@@ -84,10 +84,12 @@ class TrainConfig:
     extra: list[str] = field(default_factory=list)  # render folders or `fastunc select` files of views to add
     loss: str = "evidential"  # "evidential" (E-SCRNet) or "l1" (SCRNet baseline)
     lam: float = 0.01  # evidence regulariser weight λ of the NIG loss
-    # optimiser steps (the LR schedule spans them); ~30 min at 320×240 on 2 AVX2 cores.  One cycle of 4500 is
-    # worse than 3000 on RedKitchen ds2 (54.0 vs 62.2 % < 5 cm/5°), and 3000 + a second 1500-step cycle (the
-    # pipeline's control) reaches 74.2 %: docs/RESULTS.md, 2026-12-18 ninth session
+    # optimiser steps of the first cycle (its LR schedule spans them); ~25 min at 320×240 on 2 AVX2 cores.  One
+    # cycle of 4500 is worse than 3000 on RedKitchen ds2 (54.0 vs 62.2 % < 5 cm/5°), and 3000 + a second
+    # 1500-step cycle reaches 74.2 %: docs/RESULTS.md, 2026-12-18 ninth session; hence ``restart``
     steps: int = 3000
+    restart: float = 0.5  # a warm restart: after ``steps``, a second cycle of restart × steps steps with a fresh
+    # Adam, its own LR schedule and no L1 phase (0 = one cycle); what finetuning the net on the real frames again does
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule
     batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
@@ -142,6 +144,8 @@ class TrainConfig:
         for name in ("downscale", "eval_every", "threads", "batch_size"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.restart < 0:
+            raise ValueError(f"restart: must be >= 0 (0 = one cycle), got {self.restart}")
         for name in ("real_fraction", "l1_warmup"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
@@ -564,6 +568,12 @@ def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str,
     return paths
 
 
+def cycles(cfg: TrainConfig) -> list[int]:
+    """Steps of each LR cycle of a training: ``[steps]``, or ``[steps, round(restart × steps)]``."""
+    second = int(round(cfg.restart * cfg.steps))
+    return [int(cfg.steps)] + ([second] if second > 0 else [])
+
+
 def _lr_factor(progress: float) -> float:
     """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
     if progress < 0.05:
@@ -696,13 +706,20 @@ def run_train(cfg: TrainConfig) -> Path:
     log.info("precision %s%s", precision, ", torch.compile" if cfg.compile else "")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
+    lengths = cycles(cfg)
+    total = sum(lengths)
     step, elapsed0 = 0, 0.0
+    cycle, cycle_start = 0, 0  # the LR cycle running and the step it started at
     if resume_ckpt is not None:
         net.load_state_dict(resume_ckpt["state_dict"])
         opt.load_state_dict(resume_ckpt["optimizer"])
         rng.bit_generator.state = resume_ckpt["rng_state"]
         step, elapsed0 = int(resume_ckpt["step"]), float(resume_ckpt.get("train_seconds", 0.0))
-        log.info("resume: %s at step %d", ckpt_file, step)
+        cycle, cycle_start = int(resume_ckpt.get("cycle", 0)), int(resume_ckpt.get("cycle_start", 0))
+        if cycle >= len(lengths):
+            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart} "
+                             f"gives {len(lengths)} cycle(s)")
+        log.info("resume: %s at step %d (cycle %d/%d)", ckpt_file, step, cycle + 1, len(lengths))
 
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run / "config.json", asdict(cfg))
@@ -715,7 +732,8 @@ def run_train(cfg: TrainConfig) -> Path:
             "train_config": asdict(cfg), "center": center.tolist(), "step": step,
             "train_seconds": elapsed0 + time.perf_counter() - t_start - eval_s, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
-            "n_views": len(views), "n_real": len(frames), "precision": precision,
+            "n_views": len(views), "n_real": len(frames), "precision": precision, "cycle": cycle,
+            "cycle_start": cycle_start,
             "batch_queues": [q.tolist() for q in batches.queues],  # a resumed run draws the same batches
         })
 
@@ -723,7 +741,7 @@ def run_train(cfg: TrainConfig) -> Path:
     batches = _BatchOrder(len(frames), len(views) - len(frames), cfg.batch_size, cfg.real_fraction)
     if resume_ckpt is not None and len(resume_ckpt.get("batch_queues", [])) == len(batches.queues):
         batches.queues = [np.asarray(q, np.int64) for q in resume_ckpt["batch_queues"]]
-    eval_every = cfg.eval_every or max(1, cfg.steps // 10)
+    eval_every = cfg.eval_every or max(1, total // 10)
     eval_s = 0.0  # wall time of learning-curve points (not counted in the training time budget)
 
     def curve_point() -> None:
@@ -737,22 +755,41 @@ def run_train(cfg: TrainConfig) -> Path:
         eval_s += time.perf_counter() - t
 
     hist = open(run / "history.jsonl", "a")
-    bar = progress_bar(total=cfg.steps, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
+    bar = progress_bar(total=total, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
+
+    def cycle_progress(elapsed: float) -> float:
+        """How far the running cycle is, 0..1: by its steps, or by its share of the time budget (each
+        cycle's window of the budget is proportional to its steps)."""
+        p = (step - cycle_start) / lengths[cycle]
+        if budget > 0:
+            t0 = budget * sum(lengths[:cycle]) / total
+            p = max(p, (elapsed - t0) / (budget * lengths[cycle] / total))
+        return p
+
     try:
         if eval_frames and step == 0:
             curve_point()
-        while step < cfg.steps:
+        while True:
             elapsed = elapsed0 + time.perf_counter() - t_start - eval_s
             if budget > 0 and elapsed >= budget:
-                log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
+                if step < total:
+                    log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
                 break
-            progress = max(step / cfg.steps, elapsed / budget if budget > 0 else 0.0)
+            progress = cycle_progress(elapsed)
+            if progress >= 1.0:
+                if cycle + 1 == len(lengths):
+                    break
+                cycle, cycle_start = cycle + 1, step  # the warm restart: a fresh Adam and LR schedule
+                opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+                log.info("restart at step %d: LR cycle %d/%d of %d steps", step, cycle + 1, len(lengths),
+                         lengths[cycle])
+                progress = cycle_progress(elapsed)
             follow_grant()  # under the pipeline's local engine: take cores other stages freed
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(progress)
             idx = batches.next(rng)
             loss, med = _loss_and_error(fwd, ds.sample(idx, rng), cfg.lam, evidential=net.evidential,
-                                        l1=progress < cfg.l1_warmup, bf16=precision == "bf16")
+                                        l1=cycle == 0 and progress < cfg.l1_warmup, bf16=precision == "bf16")
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}")
             opt.zero_grad(set_to_none=True)
@@ -765,16 +802,16 @@ def run_train(cfg: TrainConfig) -> Path:
                 hist.write(json.dumps({"step": step, "loss": loss.item(), "median_coord_err_m": med,
                                        "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 2)}) + "\n")
                 hist.flush()
-            if eval_frames and (step % eval_every == 0 or step == cfg.steps):
+            if eval_frames and (step % eval_every == 0 or step == total):
                 curve_point()
             if step % cfg.ckpt_every == 0:
                 save(final=False)
-        if eval_frames and step % eval_every != 0 and step < cfg.steps:
+        if eval_frames and step % eval_every != 0 and step < total:
             curve_point()  # stopped by the time budget: the curve ends where the net does
     finally:
         bar.close()
         hist.close()
-    save(final=step >= cfg.steps)
+    save(final=step >= total)
     if eval_frames:
         plot_curves({cfg.out: read_curve(run)}, run / "curve", f"E-SCRNet learning curve ({cfg.eval_split} split, "
                     f"{len(eval_frames)} frames)")
@@ -847,8 +884,8 @@ def run_predict(cfg: PredictConfig) -> Path:
 def _train_cmd(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         scene=args.scene, out=args.out, split=args.split, every=args.every, downscale=args.downscale,
-        extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps, minutes=args.minutes,
-        batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
+        extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps, restart=args.restart,
+        minutes=args.minutes, batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
         view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
@@ -885,7 +922,10 @@ def register_cli(subparsers) -> None:
                    "selection file (its selected views); repeatable")
     t.add_argument("--loss", choices=("evidential", "l1"), default=d.loss)
     t.add_argument("--lam", type=float, default=d.lam, help="NIG evidence regulariser λ")
-    t.add_argument("--steps", type=int, default=d.steps)
+    t.add_argument("--steps", type=int, default=d.steps, help="steps of the first LR cycle")
+    t.add_argument("--restart", type=float, default=d.restart,
+                   help="a second LR cycle of RESTART × steps steps (fresh Adam, no L1 phase) after the first; "
+                        "0 = one cycle (e.g. to finetune with --init)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

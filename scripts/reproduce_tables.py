@@ -301,7 +301,7 @@ class Reproduction:
         self.results.setdefault("info", {}).update({
             "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
             "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
-            "scr_steps": scr.steps, "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
+            "scr_steps": " + ".join(str(n) for n in cycles(scr)), "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
             "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]})
         self._record("escrnet", 0, by_net["real"], "", None)
         self._record("high", 0, by_net["finetuned"], "", None)

@@ -78,7 +78,7 @@ def arm_config(base: str, base_tc: dict, arm: str, seed: int, steps: int, lr: fl
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     tc = TrainConfig(**{k: v for k, v in base_tc.items() if k in names})
     tc = dataclasses.replace(tc, out=str(out), init=str(base), extra=[str(selection)] if arm == "views" else [],
-                             steps=steps, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False, minutes=0.0)
+                             steps=steps, restart=0.0, lr=lr, l1_warmup=0.0, seed=seed, threads=threads, resume=False, minutes=0.0)
     changes = {k: v for k, v in (views or {}).items() if v is not None} if arm == "views" else {}
     unknown = set(changes) - names
     if unknown:

@@ -29,7 +29,8 @@ from fastunc.scr_train import (
     save_checkpoint,
 )
 
-TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10)
+TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10,
+            restart=0.0)  # one LR cycle unless a test asks for the warm restart
 
 
 @pytest.fixture(scope="module")
@@ -566,3 +567,75 @@ def test_eval_frames_reads_only_the_evenly_spaced_frames(demo, monkeypatch):
     assert [f.name for f in frames] == want and read == [want]  # one read, of exactly those frames
     assert scr_train._eval_frames(TrainConfig(scene=str(demo), eval_split="")) == []
     assert scr_train._eval_frames(TrainConfig(scene=str(demo), eval_split="nope")) == []  # logged, no curve
+
+
+def _lrs(run) -> list[float]:
+    return [json.loads(line)["lr"] for line in (run / "history.jsonl").read_text().splitlines()]
+
+
+def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(demo, tmp_path, monkeypatch):
+    """steps + restart: after the first cycle a fresh Adam and a new 1-cycle schedule, without the L1
+    phase: the same LR and loss sequence as training one cycle and then finetuning it (restart 0,
+    l1_warmup 0) for restart × steps; resumable inside the second cycle."""
+    import fastunc.scr_train as st
+
+    flags = []
+    real_loss = st._loss_and_error
+
+    def loss_recording(*a, **kw):
+        flags.append(kw["l1"])
+        return real_loss(*a, **kw)
+
+    monkeypatch.setattr(st, "_loss_and_error", loss_recording)
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "two"), steps=8, seed=1, eval_split="",
+                      **{**TINY, "every": 5, "log_every": 1, "restart": 0.5, "l1_warmup": 0.5})
+    assert st.cycles(cfg) == [8, 4] and st.cycles(replace(cfg, restart=0.0)) == [8]
+    run_train(cfg)
+    _, ck = load_checkpoint(tmp_path / "two")
+    assert ck["step"] == 12 and ck["final"] and (ck["cycle"], ck["cycle_start"]) == (1, 8)
+    assert {float(s["step"]) for s in ck["optimizer"]["state"].values()} == {4.0}  # Adam restarted at step 8
+    assert flags == [True] * 4 + [False] * 8  # the L1 phase is the first cycle's only
+    # the two-stage version: one cycle, then a finetuning of it
+    flags.clear()
+    one = replace(cfg, out=str(tmp_path / "one"), restart=0.0)
+    run_train(one)
+    run_train(replace(one, out=str(tmp_path / "ft"), init=str(tmp_path / "one"), steps=4, l1_warmup=0.0))
+    assert flags == [True] * 4 + [False] * 8
+    assert _lrs(tmp_path / "two") == pytest.approx(_lrs(tmp_path / "one") + _lrs(tmp_path / "ft"), rel=1e-12)
+    assert max(_lrs(tmp_path / "two")[8:]) > 0.5 * cfg.lr > 0.1 * cfg.lr > _lrs(tmp_path / "two")[7]
+    # killed at the second cycle's checkpoint (step 10) and resumed: bit-identical to the whole run
+    monkeypatch.setattr(st, "_loss_and_error", real_loss)
+    real_save = st.save_checkpoint
+
+    def save_then_die(path, payload):
+        real_save(path, payload)
+        if not payload["final"]:
+            raise KeyboardInterrupt("killed at the checkpoint")
+
+    monkeypatch.setattr(st, "save_checkpoint", save_then_die)
+    cut = replace(cfg, out=str(tmp_path / "cut"), ckpt_every=10)
+    with pytest.raises(KeyboardInterrupt):
+        run_train(cut)
+    monkeypatch.setattr(st, "save_checkpoint", real_save)
+    assert (load_checkpoint(tmp_path / "cut")[1]["step"], load_checkpoint(tmp_path / "cut")[1]["cycle"]) == (10, 1)
+    run_train(replace(cut, resume=True))
+    a, b = load_checkpoint(tmp_path / "two")[0].state_dict(), load_checkpoint(tmp_path / "cut")[0].state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    # a checkpoint in the second cycle cannot be resumed as a one-cycle run
+    with pytest.raises(ValueError, match="cycle 2.*restart=0.0"):
+        run_train(replace(cut, restart=0.0, resume=True))
+    with pytest.raises(ValueError, match="restart"):
+        replace(cfg, restart=-0.5)
+
+
+def test_time_budget_splits_between_the_two_cycles(demo, tmp_path):
+    # 2.4 s: the first cycle's window is 1.6 s, the second's 0.8 s; each warms up and decays in its own
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "budget"), steps=100_000, minutes=0.04, seed=0,
+                      **{**TINY, "log_every": 1, "restart": 0.5, "eval_split": ""})
+    run_train(cfg)
+    ck = torch.load(tmp_path / "budget" / "checkpoint.pt", weights_only=False)
+    assert ck["cycle"] == 1 and 1 <= ck["cycle_start"] < ck["step"] < 150_000 and not ck["final"]
+    lrs = _lrs(tmp_path / "budget")
+    first, second = lrs[:ck["cycle_start"]], lrs[ck["cycle_start"]:]
+    assert first[-1] < 0.1 * cfg.lr and max(second) > 0.5 * cfg.lr and second[-1] < 0.1 * cfg.lr
