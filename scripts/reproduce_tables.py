@@ -47,7 +47,7 @@ import numpy as np
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
 from fastunc.localize import LocalizeConfig, query_frames, run_localize
 from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, stage_configs
-from fastunc.scr_train import load_checkpoint, run_train
+from fastunc.scr_train import cycles, load_checkpoint, run_train
 from fastunc.select import run_select
 from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, engine_options, pipeline_units,
                            run_units)
@@ -301,7 +301,8 @@ class Reproduction:
         self.results.setdefault("info", {}).update({
             "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
             "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
-            "scr_steps": " + ".join(str(n) for n in cycles(scr)), "finetune_steps": ft.steps, "n_candidates": report["candidates"].get("n"),
+            "scr_steps": " + ".join(str(n) for n in cycles(scr)), "finetune_steps": ft.steps,
+            "n_candidates": report["candidates"].get("n"),
             "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]})
         self._record("escrnet", 0, by_net["real"], "", None)
         self._record("high", 0, by_net["finetuned"], "", None)
