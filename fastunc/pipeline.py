@@ -274,13 +274,13 @@ def _stage_render(rc, run: Path) -> dict:
 
 
 def _train(tc) -> dict:
-    from .scr_train import load_checkpoint, run_train
+    from .scr_train import cycles, load_checkpoint, run_train
 
     tc = dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file())
     run_train(tc)
     _, ck = load_checkpoint(tc.out)
-    return {"steps": int(ck["step"]), "train_seconds": float(ck["train_seconds"]), "n_views": int(ck["n_views"]),
-            "n_real": int(ck["n_real"]), "resumed": tc.resume}
+    return {"steps": int(ck["step"]), "cycles": cycles(tc), "train_seconds": float(ck["train_seconds"]),
+            "n_views": int(ck["n_views"]), "n_real": int(ck["n_real"]), "resumed": tc.resume}
 
 
 def _stage_train(tc, run: Path) -> dict:  # scr and finetune
@@ -492,7 +492,8 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     names = [n for n in NETS if cfg.control or n != "control"]
     loc = {name: read_json(run / "localize" / name / "report.json") for name in names}
     scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
-    data = {"real": f"{scr_m['n_real']} real frames ({scr_m['steps']} steps)",
+    base_steps = " + ".join(str(n) for n in scr_m.get("cycles") or [scr_m["steps"]])  # older markers: no cycles
+    data = {"real": f"{scr_m['n_real']} real frames ({base_steps} steps)",
             "control": f"the same real frames (+{(markers['control'].get('summary') or {}).get('steps')} steps)",
             "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
     results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"]} for n in names]

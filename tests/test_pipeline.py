@@ -104,6 +104,10 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
     ctl = json.loads((out / "control" / "config.json").read_text())
     assert ctl["extra"] == [] and ctl["init"] == str(out / "scr") and ctl["steps"] == ft["steps"] == 20
+    # the base trains two LR cycles (40, then a warm restart of 20: TrainConfig.restart); the arms one
+    assert ctl["restart"] == ft["restart"] == 0.0
+    assert report["results"][0]["data"] == "4 real frames (40 + 20 steps)" and "(40 + 20 steps)" in md
+    assert json.loads((out / "stages" / "scr.json").read_text())["summary"]["steps"] == 60
 
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)
