@@ -882,9 +882,11 @@ def run_predict(cfg: PredictConfig) -> Path:
 
 
 def _train_cmd(args: argparse.Namespace) -> int:
+    d = TrainConfig(scene="")
     cfg = TrainConfig(
         scene=args.scene, out=args.out, split=args.split, every=args.every, downscale=args.downscale,
-        extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps, restart=args.restart,
+        extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps,
+        restart=(0.0 if args.init else d.restart) if args.restart is None else args.restart,
         minutes=args.minutes, batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
@@ -923,9 +925,9 @@ def register_cli(subparsers) -> None:
     t.add_argument("--loss", choices=("evidential", "l1"), default=d.loss)
     t.add_argument("--lam", type=float, default=d.lam, help="NIG evidence regulariser λ")
     t.add_argument("--steps", type=int, default=d.steps, help="steps of the first LR cycle")
-    t.add_argument("--restart", type=float, default=d.restart,
-                   help="a second LR cycle of RESTART × steps steps (fresh Adam, no L1 phase) after the first; "
-                        "0 = one cycle (e.g. to finetune with --init)")
+    t.add_argument("--restart", type=float, default=None,
+                   help=f"a second LR cycle of RESTART × steps steps (fresh Adam, no L1 phase) after the first; "
+                        f"0 = one cycle (default {d.restart}, or 0 with --init: a finetuning is one cycle)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

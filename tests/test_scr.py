@@ -360,6 +360,14 @@ def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
     assert rc == 0
     net, ckpt = load_checkpoint(run)
     assert not net.evidential and ckpt["train_config"]["loss"] == "l1"
+    # from scratch the CLI trains the default two cycles (3 + 2 steps); with --init one, unless told
+    assert (ckpt["train_config"]["restart"], ckpt["step"]) == (TrainConfig(scene="").restart, 5)
+    small = ["--loss", "l1", "--steps", "2", "--every", "4", "--downscale", "1", "--batch-size", "2"]
+    assert cli.main(["scr", "train", str(demo), "--out", str(tmp_path / "ft"), "--init", str(run), *small]) == 0
+    assert load_checkpoint(tmp_path / "ft")[1]["step"] == 2
+    assert cli.main(["scr", "train", str(demo), "--out", str(tmp_path / "ft2"), "--init", str(run), *small,
+                     "--restart", "1"]) == 0
+    assert load_checkpoint(tmp_path / "ft2")[1]["step"] == 4
     rc = cli.main(["localize", str(run), str(demo), "--mode", "confident", "--out", str(tmp_path / "x")])
     assert rc == 2 and "evidential" in capsys.readouterr().err
     rc = cli.main(["localize", str(run), str(demo), "--mode", "all", "--out", str(tmp_path / "loc"), "--no-plots"])
