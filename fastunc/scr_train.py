@@ -90,7 +90,7 @@ class TrainConfig:
     steps: int = 3000
     restart: float = 0.5  # a warm restart: after ``steps``, a second cycle of restart × steps steps with a fresh
     # Adam, its own LR schedule and no L1 phase (0 = one cycle); what finetuning the net on the real frames again does
-    minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule
+    minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule (each cycle in proportion)
     batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
     weight_decay: float = 0.0  # Adam weight decay
