@@ -531,17 +531,10 @@ def test_rendered_views_colour_is_checked_against_the_nearest_real_frames(demo, 
         TrainConfig(scene="", view_color_tol=-0.1)
 
 
-def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch):
-    """A run killed after its mid-run checkpoint and resumed ends bit-identical to an uninterrupted one
-    (the RNG and the batch queues of real and rendered views are checkpointed)."""
+def _train_killed_at_first_checkpoint(cfg: TrainConfig, monkeypatch) -> None:
+    """Train ``cfg`` until its first mid-run checkpoint is written, then die (as a killed job would)."""
     import fastunc.scr_train as st
 
-    sc = _write_render_dir(demo, tmp_path / "render")
-    assert sc.frames
-    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "full"), steps=10, seed=3, eval_split="",
-                      extra=[str(tmp_path / "render")], view_geometry="render",
-                      **{**TINY, "every": 5, "batch_size": 3, "ckpt_every": 4})
-    run_train(cfg)
     real_save = st.save_checkpoint
 
     def save_then_die(path, payload):
@@ -550,15 +543,31 @@ def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch
             raise KeyboardInterrupt("killed after the first checkpoint")
 
     monkeypatch.setattr(st, "save_checkpoint", save_then_die)
-    cut = replace(cfg, out=str(tmp_path / "cut"))
     with pytest.raises(KeyboardInterrupt):
-        run_train(cut)
+        run_train(cfg)
     monkeypatch.setattr(st, "save_checkpoint", real_save)
-    assert load_checkpoint(tmp_path / "cut")[1]["step"] == 4
-    run_train(replace(cut, resume=True))
-    a, b = load_checkpoint(tmp_path / "full")[0].state_dict(), load_checkpoint(tmp_path / "cut")[0].state_dict()
+
+
+def _assert_same_weights(run_a, run_b) -> None:
+    a, b = load_checkpoint(run_a)[0].state_dict(), load_checkpoint(run_b)[0].state_dict()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch):
+    """A run killed after its mid-run checkpoint and resumed ends bit-identical to an uninterrupted one
+    (the RNG and the batch queues of real and rendered views are checkpointed)."""
+    sc = _write_render_dir(demo, tmp_path / "render")
+    assert sc.frames
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "full"), steps=10, seed=3, eval_split="",
+                      extra=[str(tmp_path / "render")], view_geometry="render",
+                      **{**TINY, "every": 5, "batch_size": 3, "ckpt_every": 4})
+    run_train(cfg)
+    cut = replace(cfg, out=str(tmp_path / "cut"))
+    _train_killed_at_first_checkpoint(cut, monkeypatch)
+    assert load_checkpoint(tmp_path / "cut")[1]["step"] == 4
+    run_train(replace(cut, resume=True))
+    _assert_same_weights(tmp_path / "full", tmp_path / "cut")
 
 
 def test_eval_frames_reads_only_the_evenly_spaced_frames(demo, monkeypatch):
@@ -613,23 +622,11 @@ def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(de
     assert max(_lrs(tmp_path / "two")[8:]) > 0.5 * cfg.lr > 0.1 * cfg.lr > _lrs(tmp_path / "two")[7]
     # killed at the second cycle's checkpoint (step 10) and resumed: bit-identical to the whole run
     monkeypatch.setattr(st, "_loss_and_error", real_loss)
-    real_save = st.save_checkpoint
-
-    def save_then_die(path, payload):
-        real_save(path, payload)
-        if not payload["final"]:
-            raise KeyboardInterrupt("killed at the checkpoint")
-
-    monkeypatch.setattr(st, "save_checkpoint", save_then_die)
     cut = replace(cfg, out=str(tmp_path / "cut"), ckpt_every=10)
-    with pytest.raises(KeyboardInterrupt):
-        run_train(cut)
-    monkeypatch.setattr(st, "save_checkpoint", real_save)
+    _train_killed_at_first_checkpoint(cut, monkeypatch)
     assert (load_checkpoint(tmp_path / "cut")[1]["step"], load_checkpoint(tmp_path / "cut")[1]["cycle"]) == (10, 1)
     run_train(replace(cut, resume=True))
-    a, b = load_checkpoint(tmp_path / "two")[0].state_dict(), load_checkpoint(tmp_path / "cut")[0].state_dict()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    _assert_same_weights(tmp_path / "two", tmp_path / "cut")
     # a checkpoint in the second cycle cannot be resumed as a one-cycle run
     with pytest.raises(ValueError, match="cycle 2.*restart=0.0"):
         run_train(replace(cut, restart=0.0, resume=True))
