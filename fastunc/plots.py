@@ -14,12 +14,17 @@ from __future__ import annotations
 
 import functools
 import io
+import logging
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from .io import atomic_write_bytes
+
+# matplotlib's PDF backend subsets fonts with fontTools, which logs a dozen INFO lines per figure: under
+# ``-v`` or a script's INFO logging they would bury the progress lines
+logging.getLogger("fontTools").setLevel(logging.WARNING)
 
 __all__ = ["STYLE", "COLORS", "new_figure", "save_figure", "plot_cdf", "plot_sparsification",
            "plot_learning_curve", "plot_trajectory", "styled"]

@@ -238,8 +238,9 @@ class Reproduction:
     def units(self) -> list[Unit]:
         """Every unit of the tables with what it reads, in the order a serial run does them: the base
         pipeline's stages (after the demo scene), Table V's localizations of the base E-SCRNet, ours and
-        the control for seeds 1 .. N−1 (seed 0's are the pipeline's), the other finetuning rows seed
-        after seed (each after its selection), then the SCRNets."""
+        the control for seeds 1 .. N−1 (seed 0's are the pipeline's), the other finetuning rows' seed 0
+        (each after its selection), the SCRNets, then the other rows' seeds 1 .. N−1: an interrupted run has
+        the comparison's seeds and every table's rows once before the ablation's spread over seeds."""
         configs = stage_configs(self.cfg)
         scr, ft, sel_cfg, lc = configs["scr"], configs["finetune"], configs["select"], configs["localize"]["real"]
         after = ("scene",) if self.demo else ()
@@ -252,10 +253,20 @@ class Reproduction:
         rows = self.out / "rows"
         names = {u.name for u in units}
         # Tables III / IV: the method's own comparison first (ours and the control, every seed), then the
-        # other rows seed after seed, then the SCRNets: an interrupted run has the comparison's seeds first
+        # other rows' seed 0, the SCRNets (Tables IV-VI), then the other rows' further seeds
         order = [(seed, name) for seed in range(1, self.seeds) for name in ("high", "control")]
-        order += [(seed, name) for seed in range(self.seeds) for name in FINETUNE_ROWS if name not in ("high", "control")]
-        for seed, name in order:
+        order += [(0, name) for name in FINETUNE_ROWS if name not in ("high", "control")]
+        order += [None]  # the SCRNets
+        order += [(seed, name) for seed in range(1, self.seeds) for name in FINETUNE_ROWS if name not in ("high", "control")]
+        for item in order:
+            if item is None:
+                # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
+                for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
+                    tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
+                    units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
+                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
+                continue
+            seed, name = item
             policy, pruned = FINETUNE_ROWS[name]
             if name == "control" and not self.cfg.control:
                 continue
@@ -275,11 +286,6 @@ class Reproduction:
                                      **({} if pruned else _NO_PRUNE_TRAIN))
             units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
                               deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
-        # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
-        for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
-            tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
-            units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
-                              cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
         return units
 
     def on_done(self, unit: Unit, result, info: dict) -> None:

@@ -230,7 +230,6 @@ def main(argv=None) -> int:
         if not path.exists():
             ap.error(f"{flag} {path}: not found")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("fontTools").setLevel(logging.WARNING)  # matplotlib's PDF font subsetting
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _, ckpt = load_checkpoint(args.base)

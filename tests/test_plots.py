@@ -98,3 +98,16 @@ def test_up_frame_puts_up_on_the_vertical_axis():
         R = _up_frame(up)
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
         assert np.allclose(R @ (np.asarray(up) / np.linalg.norm(up)), [0, 0, 1])
+
+
+def test_saving_a_pdf_under_info_logging_keeps_fonttools_quiet(tmp_path, caplog):
+    """matplotlib's PDF font subsetting (fontTools) logs INFO per figure; a run logging at INFO (``-v``, the
+    scripts) must see none of it, while fastunc's own INFO lines still pass."""
+    import logging
+
+    caplog.set_level(logging.INFO)  # the root logger at INFO, as ``-v`` sets it
+    plot_cdf(tmp_path / "cdf.png", {"a": (np.array([0.01, 0.02]), np.array([1.0, 2.0]))})
+    assert (tmp_path / "cdf.pdf").is_file()
+    assert not [r for r in caplog.records if r.name.startswith("fontTools")]
+    logging.getLogger("fastunc.test").info("still heard")
+    assert [r.getMessage() for r in caplog.records if r.name == "fastunc.test"] == ["still heard"]

@@ -63,6 +63,22 @@ def scene(tmp_path_factory):
                            supersample=1)
 
 
+def test_units_put_every_row_once_before_the_further_seeds(scene, tmp_path):
+    """An interrupted run fills each table first: the comparison's seeds, then seed 0 of every other row, the
+    SCRNets, and only then the other rows' further seeds (each finetuning after its selection)."""
+    cfg = rt.PipelineConfig(scene=str(scene), out=str(tmp_path / "pipeline")).merged(rt.SCENE_SETTINGS).validate()
+    names = [u.name for u in rt.Reproduction(cfg, tmp_path, 3).units()]
+    trains = [n.split(" ", 1)[1] for n in names if n.startswith(("finetune ", "train "))]
+    assert trains == ["high-s1", "control-s1", "high-s2", "control-s2", "low-s0", "random-s0", "noprune-s0",
+                      "scrnet", "scrnet_all", "low-s1", "random-s1", "noprune-s1", "low-s2", "random-s2",
+                      "noprune-s2"]
+    for n in names:
+        if n.startswith("finetune ") and not n.startswith("finetune control"):
+            row, seed = n.split(" ")[1].split("-s")
+            sel = f"select select-{row}" + (f"-s{seed}" if row == "random" else "")
+            assert names.index(sel) < names.index(n)
+
+
 def test_tiny_run_end_to_end_then_resumes(scene, tmp_path, monkeypatch):
     cfg = tmp_path / "tiny.json"
     # the tiny fit's views are noisy: pixel thresholds off too, so the selected views are trained on
