@@ -23,7 +23,9 @@ stage modules), so an interrupted stage never looks complete.  On a re-run a com
 skipped unless (a) its settings changed (the marker records them: the stage's config section and the
 top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it
 depends on ran in this invocation, or (c) ``redo`` names it; then its outputs are removed and it
-runs again.  An interrupted stage (``stages/<stage>.started.json`` without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
+runs again.  The marker also records the stage's whole config as it ran, defaults included: a stage
+skipped although this version's defaults differ (an upgrade changed one) says which, and that
+``--redo STAGE`` runs it with them; it is not re-run unasked.  An interrupted stage (``stages/<stage>.started.json`` without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
 from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
 render ← fit, candidates; select ← render, scr; finetune ← scr, select; control ← scr;
 localize ← scr, finetune, control.
@@ -237,6 +239,40 @@ def _settings(cfg: PipelineConfig, stage: str) -> dict:
     return json.loads(json.dumps({**top, **tables}))
 
 
+def _resolved(config, run: Path) -> dict:
+    """A stage's whole config as it runs, defaults included, flattened to ``{"field.sub": value}`` (JSON
+    values), with this run's folder written ``RUN`` (a copied run compares equal) and the
+    :data:`SPEED_ONLY` fields left out.  ``config``: the stage's dataclass, or a dict of them (localize)."""
+    def plain(c):
+        if dataclasses.is_dataclass(c):
+            return {f.name: plain(getattr(c, f.name)) for f in dataclasses.fields(c)}
+        return {k: plain(v) for k, v in c.items()} if isinstance(c, dict) else c
+
+    text = json.dumps(plain(config), default=str)
+    for prefix in {str(run.resolve()), str(run)}:
+        text = text.replace(json.dumps(prefix)[1:-1], "RUN")
+    flat: dict = {}
+
+    def walk(d, key):
+        if isinstance(d, dict) and d:
+            for k, v in d.items():
+                walk(v, f"{key}.{k}" if key else k)
+        elif key.rsplit(".", 1)[-1] not in SPEED_ONLY:
+            flat[key] = d
+    walk(json.loads(text), "")
+    return flat
+
+
+def _defaults_changed(marker: dict, resolved: dict) -> list[str]:
+    """Fields whose value in ``resolved`` (this code's) differs from the one a marker recorded when its stage
+    ran: a default that changed since (the stage's settings, its config table, did not).  [] for a marker
+    from before markers recorded it."""
+    then = marker.get("resolved")
+    if not isinstance(then, dict):
+        return []
+    return sorted(k for k in set(then) | set(resolved) if then.get(k, "(absent)") != resolved.get(k, "(absent)"))
+
+
 # ----------------------------------------------------------------------------------------------
 # stages: each takes (stage config, run folder) and returns a small JSON-able summary
 
@@ -390,8 +426,15 @@ def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, r
         why = f"{', '.join(d for d in deps if d in ran)} ran again"
     elif done is not None and done.get("settings") != settings:
         why = "settings changed"
+    resolved = _resolved(configs[stage], run)
     if done is not None and why is None:
-        progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran)")
+        changed = _defaults_changed(done, resolved)
+        note = ""
+        if changed:
+            shown = ", ".join(f"{k} {done['resolved'].get(k)!r} -> {resolved.get(k)!r}" for k in changed[:4])
+            note = (f"; this version's defaults differ from those it ran with ({shown}"
+                    f"{', ...' if len(changed) > 4 else ''}): --redo {stage} runs it with them")
+        progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran){note}")
         return False
     if why is None and started is not None and started.get("settings") != settings:
         why = "settings changed since the interrupted run"
@@ -409,7 +452,8 @@ def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, r
     summary = STAGE_FUNCS[stage](configs[stage], run)
     seconds = time.perf_counter() - t0
     atomic_write_json(_marker(run, stage), {"stage": stage, "settings": settings, "seconds": seconds,
-                                            "resumed": not fresh, "finished": time.time(), "summary": summary})
+                                            "resumed": not fresh, "finished": time.time(), "summary": summary,
+                                            "resolved": resolved})
     _marker(run, stage, started=True).unlink(missing_ok=True)
     progress(f"{tag}: done in {seconds:.1f} s")
     return True

@@ -125,6 +125,48 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert [r["net"] for r in report["results"]] == ["real", "finetuned"]
 
 
+def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp_path, monkeypatch):
+    """The marker records the stage's whole config; a resume under other defaults (an upgrade: here the
+    config handed to the stage differs while the settings table does not) skips the stage but says which
+    fields differ and how to re-run it.  A copied run folder, other threads or an old marker: no note."""
+    import dataclasses
+    import shutil
+
+    from fastunc.candidates import CandidateConfig
+
+    monkeypatch.setitem(pl.STAGE_FUNCS, "candidates", lambda cc, run: {"n": cc.n})
+    cfg = _cfg(scene, tmp_path / "run")
+    pl.prepare_run(cfg)
+    cc = CandidateConfig(n=6, seed=3)
+    assert pl.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=print)
+    marker = json.loads((tmp_path / "run" / "stages" / "candidates.json").read_text())
+    assert marker["resolved"]["n"] == 6 and marker["resolved"]["free_fraction"] == cc.free_fraction
+
+    def skipped(cfg, cc):
+        lines = []
+        assert not pl.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=lines.append)
+        (line,) = lines
+        assert "complete, skipped" in line
+        return line
+
+    assert "defaults" not in skipped(cfg, cc)
+    line = skipped(cfg, dataclasses.replace(cc, free_fraction=0.5, clearance=0.2))
+    assert "free_fraction 0.3 -> 0.5" in line and "clearance 0.1 -> 0.2" in line and "--redo candidates" in line
+    # a run folder copied elsewhere: its own paths are RUN in the record, so nothing differs
+    shutil.copytree(tmp_path / "run", tmp_path / "copy")
+    copy = _cfg(scene, tmp_path / "copy")
+    m = {"candidates": {"x": str(tmp_path / "run" / "fit")}}
+    assert pl._resolved(m, tmp_path / "run") == pl._resolved({"candidates": {"x": str(tmp_path / "copy" / "fit")}},
+                                                             tmp_path / "copy") == {"candidates.x": "RUN/fit"}
+    assert "defaults" not in skipped(copy, cc)
+    # a thread count is speed only
+    assert pl._resolved({"a": {"threads": 2, "b": 1}}, tmp_path) == {"a.b": 1}
+    # a marker written before markers recorded the config
+    del marker["resolved"]
+    (tmp_path / "run" / "stages" / "candidates.json").write_text(json.dumps(marker))
+    assert "defaults" not in skipped(cfg, dataclasses.replace(cc, free_fraction=0.5))
+
+
 def test_local_engine_runs_the_same_stages_and_resumes(scene, tmp_path):
     # the stages side by side in child processes: every stage runs once, the report is complete,
     # and a second run (serial) finds everything done
