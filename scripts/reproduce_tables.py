@@ -350,7 +350,7 @@ def train_once(tc, name: str) -> float | None:
     done = Path(tc.out) / "done.json"
     if done.is_file():
         return None
-    _say(f"train {name} -> {tc.out} ({tc.steps} steps, loss {tc.loss})")
+    _say(f"train {name} -> {tc.out} ({' + '.join(str(n) for n in cycles(tc))} steps, loss {tc.loss})")
     t0 = time.perf_counter()
     run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
     seconds = time.perf_counter() - t0
