@@ -252,24 +252,10 @@ class Reproduction:
                               deps=("scr",), cpus=resolve_threads(lc.threads), memory_gb=MEMORY_GB["localize"]))
         rows = self.out / "rows"
         names = {u.name for u in units}
-        # Tables III / IV: the method's own comparison first (ours and the control, every seed), then the
-        # other rows' seed 0, the SCRNets (Tables IV-VI), then the other rows' further seeds
-        order = [(seed, name) for seed in range(1, self.seeds) for name in ("high", "control")]
-        order += [(0, name) for name in FINETUNE_ROWS if name not in ("high", "control")]
-        order += [None]  # the SCRNets
-        order += [(seed, name) for seed in range(1, self.seeds) for name in FINETUNE_ROWS if name not in ("high", "control")]
-        for item in order:
-            if item is None:
-                # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
-                for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
-                    tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
-                    units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
-                                      cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
-                continue
-            seed, name = item
+        def finetune_row(seed: int, name: str) -> None:
             policy, pruned = FINETUNE_ROWS[name]
             if name == "control" and not self.cfg.control:
-                continue
+                return
             tag = f"{name}-s{seed}"
             extra, deps = [], ["scr"]
             if policy is not None:
@@ -286,6 +272,23 @@ class Reproduction:
                                      **({} if pruned else _NO_PRUNE_TRAIN))
             units.append(Unit(f"finetune {tag}", _row_unit, (name, seed, tag, tc, lc, "confident"),
                               deps=tuple(deps), cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
+
+        # Tables III / IV: the method's own comparison first (ours and the control, every seed), then the
+        # other rows' seed 0, the SCRNets (Tables IV-VI), then the other rows' further seeds
+        others = [name for name in FINETUNE_ROWS if name not in ("high", "control")]
+        for seed in range(1, self.seeds):
+            finetune_row(seed, "high")
+            finetune_row(seed, "control")
+        for name in others:
+            finetune_row(0, name)
+        # Tables IV / V / VI: SCRNet on the real frames, then on all frames (one seed)
+        for name, every in (("scrnet", self.cfg.every), ("scrnet_all", 1)):
+            tc = dataclasses.replace(scr, out=str(rows / name), loss="l1", every=every)
+            units.append(Unit(f"train {name}", _row_unit, (name, 0, name, tc, lc, "all"), deps=after,
+                              cpus=resolve_threads(tc.threads), memory_gb=t_mem, grows=True))
+        for seed in range(1, self.seeds):
+            for name in others:
+                finetune_row(seed, name)
         return units
 
     def on_done(self, unit: Unit, result, info: dict) -> None:
