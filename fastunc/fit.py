@@ -14,8 +14,12 @@ With ``appearance = "affine"`` each training frame i has its own colour transfor
 ``C_i = A_i C + b_i`` (``A_i`` [3, 3] from the identity, ``b_i`` [3] from 0, centred so that they
 average to the identity over the frames; NeRF-W / nerfacto's per-image appearance, reduced to
 exposure and white balance), applied to the rendered colour mean before the loss, with
-``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance is left as rendered.  Novel views, candidates and ``fastunc eval`` render the neutral appearance
-(identity): the field itself, with no frame's exposure.
+``appearance_reg * mean_i(|A_i - I|^2 + |b_i|^2)`` added; the colour variance is left as rendered.  A novel
+camera has no transform of its own: it renders either the neutral appearance (identity: the field
+itself, with no frame's exposure; candidates by default) or the mean transform of its nearest training
+cameras (:func:`nearest_appearance`; ``fastunc eval``'s default): auto-exposure follows what the camera
+sees, so cameras that see the same part of the scene share their exposure (RedKitchen: +1.5 dB raw on
+held-out frames, docs/RESULTS.md).
 
 With ``pose_refine`` each training frame also gets a camera correction (:class:`FramePoseCorrection`:
 rotation about the camera centre and translation, centred over the frames so the world frame does
@@ -60,7 +64,7 @@ from .unerf import FieldConfig, MarchConfig, UNeRF, camera_rays, render_image, r
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FitConfig", "FrameColorAffine", "fit", "load_run", "TrainingDiverged", "preview_panel"]
+__all__ = ["FitConfig", "FrameColorAffine", "fit", "load_run", "TrainingDiverged", "preview_panel", "nearest_appearance"]
 
 CHECKPOINT = "checkpoint.pt"
 APPEARANCES = ("none", "affine")
@@ -378,6 +382,44 @@ def transfer_to_world(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, to: str)
     log.info("the fit refined its cameras: %d poses moved into the %s's world by %.1f cm (mean; max %.1f)",
              len(out), to, 100 * shift.mean(), 100 * shift.max())
     return out
+
+
+APPEARANCE_NEIGHBOURS = 3  # training cameras averaged by nearest_appearance (1 and 8: level, RESULTS.md)
+
+
+def nearest_appearance(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, world: str,
+                       n: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Colour transforms for novel cameras: the mean of their ``n`` nearest training frames' transforms
+    (``n`` default :data:`APPEARANCE_NEIGHBOURS`).
+
+    A camera's colour, ``A C + b`` of the rendered ``C`` (linear [0, 1] RGB, as
+    :class:`FrameColorAffine`), then looks as the training frames that saw the same part of the scene
+    did.  Nearness is :func:`fastunc.poses.nearest_poses` (centre distance + axis angle) to the
+    training cameras of ``world``: ``"scene"`` (the scene's poses; held-out frames) or ``"field"``
+    (the refined ones; candidates).  No information beyond the camera's pose is used.
+
+    Args:
+        c2w_M44: [M, 4, 4] camera-to-world poses.
+
+    Returns:
+        ``(A [M, 3, 3], b [M, 3])`` float32, or ``None`` when the fit learned no per-frame appearance.
+    """
+    from .poses import nearest_poses
+
+    n = APPEARANCE_NEIGHBOURS if n is None else n
+    if world not in ("scene", "field"):
+        raise ValueError(f"nearest_appearance: world must be 'scene' or 'field', got {world!r}")
+    if n < 1:
+        raise ValueError(f"nearest_appearance: n must be >= 1, got {n}")
+    if "appearance" not in ck:
+        return None
+    app = FrameColorAffine(len(ck["train_frames"]))
+    app.load_state_dict(ck["appearance"])
+    A, b = (t.detach().numpy() for t in app.transforms())
+    _, own, refined = train_cameras(fcfg, ck)
+    cams = own if world == "scene" else refined
+    idx = np.stack([nearest_poses(cams, c, n) for c in np.asarray(c2w_M44)])  # [M, n]
+    return A[idx].mean(1).astype(np.float32), b[idx].mean(1).astype(np.float32)
 
 
 def depth_points(frames: list[Frame], max_per_frame: int = 40000) -> torch.Tensor:

@@ -8,8 +8,11 @@ a random ordering, plus the Spearman correlation of uncertainty and error over a
 Colour error per pixel = mean over RGB of the squared error; depth error = squared z error.
 Next to the raw PSNR (the headline) ``psnr_affine`` is the PSNR after a per-image affine colour fit of
 the render to the ground truth (:func:`fastunc.metrics.affine_psnr`): the gap between the two is what
-exposure and white balance cost, the rest is geometry and detail.  Renders use the neutral appearance
-(no per-frame colour transform: held-out frames have none).  A fit that refined its cameras is rendered
+exposure and white balance cost, the rest is geometry and detail.  A fit with per-frame colour transforms
+(``appearance = "affine"``) renders each held-out frame with the mean transform of its nearest training
+cameras (``appearance = "nearest"``, the default: :func:`fastunc.fit.nearest_appearance`, from the pose
+alone) and reports ``psnr_neutral``, the identity transform's, beside it (``appearance = "neutral"``
+makes that the headline); ``psnr_affine`` does not depend on the choice.  A fit that refined its cameras is rendered
 at each held-out pose moved into the field's world (:func:`fastunc.fit.transfer_to_world`).
 """
 
@@ -22,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .fit import load_run, preview_panel, transfer_to_world
+from .fit import load_run, nearest_appearance, preview_panel, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
 from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
@@ -32,7 +35,9 @@ from .unerf import render_image
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvalConfig", "evaluate"]
+__all__ = ["EvalConfig", "evaluate", "APPEARANCES"]
+
+APPEARANCES = ("nearest", "neutral")  # how a held-out frame is coloured (module docstring)
 
 
 @dataclass
@@ -43,6 +48,11 @@ class EvalConfig:
     ause_steps: int = 100  # sparsification fractions
     json: str | None = None  # output JSON (default RUN/eval/eval_<split>.json); its pictures go beside it
     seed: int = 0  # random-ordering baseline
+    appearance: str = "nearest"  # colour of a held-out frame: "nearest" training cameras' transform, or "neutral"
+
+    def __post_init__(self):
+        if self.appearance not in APPEARANCES:
+            raise ValueError(f"eval: appearance must be one of {APPEARANCES}, got {self.appearance!r}")
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
@@ -56,9 +66,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     json_path, sparsification_png, first_png = _outputs(cfg)  # a bad --json fails before any work
     model, grid, fcfg, ck = load_run(cfg.run)
     frames = load_spaced(fcfg.scene, cfg.split, cfg.max_frames, downscale=fcfg.downscale)  # only those are read
-    field_c2w = transfer_to_world(fcfg, ck, np.stack([f.c2w for f in frames]), "field")  # None: one world
+    scene_c2w = np.stack([f.c2w for f in frames])
+    field_c2w = transfer_to_world(fcfg, ck, scene_c2w, "field")  # None: one world
+    app = nearest_appearance(fcfg, ck, scene_c2w, "scene") if cfg.appearance == "nearest" else None
     rng = np.random.default_rng(cfg.seed)
-    per = {k: [] for k in ("psnr", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
+    per = {k: [] for k in ("psnr", "psnr_neutral", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
     pool = {k: [] for k in ("ce", "cv", "de", "dv")}
     abs_err, abs_err_med = [], []
@@ -68,8 +80,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         c2w = f.c2w if field_c2w is None else field_c2w[i]
         r = render_image(model, grid, fcfg.march, f.K, c2w, H, W, backend=fcfg.backend)
         gt = f.rgb.astype(np.float32) / 255.0
-        per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
+        per["psnr_neutral"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         per["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
+        if app is not None:  # the colour errors below, the headline PSNR and the preview are of this colour
+            r["rgb"] = r["rgb"] @ app[0][i].T + app[1][i]
+        per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         ce = ((r["rgb"] - gt) ** 2).mean(-1).ravel()
         cv = r["color_var"].ravel()
         a = ause(ce, cv, cfg.ause_steps)
@@ -101,12 +116,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     res = {
         "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
         "psnr": float(np.mean(per["psnr"])),
+        "psnr_neutral": float(np.mean(per["psnr_neutral"])),
         "psnr_affine": float(np.mean(per["psnr_affine"])),
+        "appearance": "nearest" if app is not None else "neutral",
         # the tail: a mean far above the median means a few pixels (edges, floaters, holes) carry the MAE
         **_abs_stats(abs_all, "depth"),
         # the same errors of the median-depth render (unerf.render_image's depth_median)
         **_abs_stats(np.concatenate(abs_err_med), "median_depth"),
-        **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if k not in ("psnr", "psnr_affine")},
+        **{k: float(np.mean(v)) if v else float("nan") for k, v in per.items() if not k.startswith("psnr")},
         "spearman_color": spearman(np.concatenate(pool["cv"]), np.concatenate(pool["ce"])),
         "spearman_depth": spearman(np.concatenate(pool["dv"]), np.concatenate(pool["de"])),
         "poses_to_field_world": field_c2w is not None,
@@ -150,9 +167,12 @@ def _abs_stats(err: np.ndarray, prefix: str) -> dict:
 
 
 def _cli(args) -> int:
-    res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json))
-    print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB ({res['psnr_affine']:.2f} dB "
-          f"after a per-image affine colour fit), depth MAE "
+    res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json,
+                              appearance=args.appearance))
+    colour = (f" (nearest training cameras' colour; neutral {res['psnr_neutral']:.2f} dB)"
+              if res["appearance"] == "nearest" else "")
+    print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB{colour}, "
+          f"{res['psnr_affine']:.2f} dB after a per-image affine colour fit; depth MAE "
           f"{100 * res['depth_mae_m']:.2f} cm (median {100 * res['depth_median_m']:.2f}, 95th percentile "
           f"{100 * res['depth_p95_m']:.2f}), RMSE {100 * res['depth_rmse_m']:.2f} cm; median-depth render MAE "
           f"{100 * res['median_depth_mae_m']:.2f} cm (95th percentile {100 * res['median_depth_p95_m']:.2f})")
@@ -169,4 +189,7 @@ def register_cli(sub) -> None:
     p.add_argument("--max-frames", type=int, default=50, help="evenly spaced subset (0 = all; default 50)")
     p.add_argument("--json", help="output JSON (default RUN/eval/eval_<split>.json); the plot and the first frame's "
                    "preview go beside it as NAME_sparsification.png and NAME_first_frame.png")
+    p.add_argument("--appearance", choices=APPEARANCES, default="nearest",
+                   help="a fit with per-frame colour transforms: colour each frame by the mean transform of its "
+                   "nearest training cameras (default) or render the neutral colour (the identity); both are reported")
     p.set_defaults(func=_cli)

@@ -265,12 +265,13 @@ def _resolved(config, run: Path) -> dict:
 
 def _defaults_changed(marker: dict, resolved: dict) -> list[str]:
     """Fields whose value in ``resolved`` (this code's) differs from the one a marker recorded when its stage
-    ran: a default that changed since (the stage's settings, its config table, did not).  [] for a marker
-    from before markers recorded it."""
+    ran: a default that changed since (the stage's settings, its config table, did not).  Only fields both
+    know are compared: a field added since defaults to what the code did before it (e.g. render's
+    ``appearance``), one removed since has no value here.  [] for a marker from before markers recorded it."""
     then = marker.get("resolved")
     if not isinstance(then, dict):
         return []
-    return sorted(k for k in set(then) | set(resolved) if then.get(k, "(absent)") != resolved.get(k, "(absent)"))
+    return sorted(k for k in set(then) & set(resolved) if then[k] != resolved[k])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -44,6 +44,12 @@ that E-SCRNet, whose scene coordinates and TSDF use the scene's poses, sees the 
 where the scene has it.  ``--split`` views are the scene's own poses: they are rendered where the
 field has them (the reverse move) and written as they are.
 
+Colour.  A fit with per-frame colour transforms (``appearance = "affine"``) renders the neutral colour
+by default (``appearance = "neutral"``: the field itself; what the pipeline's views are measured with);
+``appearance = "nearest"`` colours each view by the mean transform of its nearest training cameras
+(:func:`fastunc.fit.nearest_appearance`): the exposure and white balance the capture had there.  Only
+``color.png`` changes; the colour variance is left as rendered (as in training).
+
 Resuming.  Each file is written atomically and a view's ``color.png`` last, so a view is complete
 iff its ``color.png`` exists; re-running skips complete views (their summary rows are recomputed
 from the written files, so the tables are the same).  ``render.json`` records the camera, poses,
@@ -85,6 +91,7 @@ UNC_KEYS = ("depth", "color_var", "depth_var", "opacity")  # arrays of frame-XXX
 SUMMARY_COLUMNS = ("index", "frame", "pose_id", "color_var_mean", "color_var_p90", "depth_var_mean",
                    "depth_var_p90", "depth_min", "depth_median", "opaque_fraction", "out_of_bounds")
 MANIFEST = "render.json"
+APPEARANCES = ("neutral", "nearest")  # RenderConfig.appearance
 MM_PER_M = 1000.0
 U16_MAX_VALID = 65534  # 65535 is read as invalid
 
@@ -109,6 +116,7 @@ class RenderConfig:
     chunk: int = 1 << 15  # rays per render batch
     force: bool = False  # re-render complete views (and accept a folder made with other settings)
     previews: bool = True  # write previews/
+    appearance: str = "neutral"  # "neutral" or "nearest" (module docstring, "Colour")
 
     def validate(self) -> "RenderConfig":
         if (self.candidates is None) == (self.split is None):
@@ -128,6 +136,8 @@ class RenderConfig:
             raise ValueError(f"depth_range must be (near, far) with 0 <= near < far, got {self.depth_range}")
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk}")
+        if self.appearance not in APPEARANCES:
+            raise ValueError(f"render: appearance must be one of {APPEARANCES}, got {self.appearance!r}")
         return self
 
 
@@ -139,6 +149,7 @@ class _View:
     hw: tuple[int, int]
     gt: Frame | None = None  # real frame (split mode)
     scene_c2w: np.ndarray | None = None  # [4, 4] the pose in the scene's world, written to pose.txt; None = c2w
+    color_Ab: tuple[np.ndarray, np.ndarray] | None = None  # colour transform (A [3, 3], b [3]); None = neutral
 
     @property
     def written_c2w(self) -> np.ndarray:
@@ -219,7 +230,7 @@ def _base_camera(cfg: RenderConfig, ck: dict, run: Path) -> tuple[np.ndarray, tu
 
 def _plan(cfg: RenderConfig):
     """Validate the inputs and list the views: ``(model, grid, fit config, checkpoint, views, source)``."""
-    from .fit import load_run, transfer_to_world
+    from .fit import load_run, nearest_appearance, transfer_to_world
 
     cfg.validate()
     names = poses = None
@@ -240,6 +251,12 @@ def _plan(cfg: RenderConfig):
         views = [_View(f.name, f.c2w if field_c2w is None else field_c2w[i], f.K, f.hw, f,
                        scene_c2w=None if field_c2w is None else f.c2w) for i, f in enumerate(frames)]
         source = {"split": cfg.split, "scene": str(fcfg.scene)}
+    app = nearest_appearance(fcfg, ck, np.stack([v.c2w for v in views]), "field") if cfg.appearance == "nearest" else None
+    if app is None and cfg.appearance == "nearest":
+        log.warning("render: %s learned no per-frame colour (appearance none): --appearance nearest renders "
+                    "the neutral colour", run)
+    for i, v in enumerate(views if app is not None else ()):
+        v.color_Ab = (app[0][i], app[1][i])
     Ks = {tuple(np.round(v.K, 9).reshape(-1)) for v in views}
     if len(Ks) != 1 or len({v.hw for v in views}) != 1:
         raise ValueError(f"render: views need one camera for the frames layout; got {len(Ks)} intrinsics "
@@ -259,10 +276,13 @@ def _manifest(cfg: RenderConfig, fcfg, ck: dict, views: list[_View], source: dic
     return {"run": str(Path(cfg.run).resolve()), "iteration": int(ck["iteration"]), **source,
             "K": views[0].K.tolist(), "hw": list(views[0].hw), "n_views": len(views), "poses_sha256": h.hexdigest(),
             "march": asdict(march), "backend": fcfg.backend, "opacity_threshold": cfg.opacity_threshold,
-            "depth_range": list(depth_range), "poses_to_scene_world": views[0].scene_c2w is not None}
+            "depth_range": list(depth_range), "poses_to_scene_world": views[0].scene_c2w is not None,
+            "appearance": "nearest" if views[0].color_Ab is not None else "neutral"}
 
 
-_COMPARED = ("run", "iteration", "K", "hw", "n_views", "poses_sha256", "march", "opacity_threshold", "depth_range")
+_COMPARED = ("run", "iteration", "K", "hw", "n_views", "poses_sha256", "march", "opacity_threshold", "depth_range",
+             "appearance")
+_BEFORE = {"appearance": "neutral"}  # what a manifest written before a compared field existed had
 
 
 def _check_folder(out: Path, manifest: dict, force: bool) -> None:
@@ -274,7 +294,7 @@ def _check_folder(out: Path, manifest: dict, force: bool) -> None:
                              "choose another --out")
         return
     old = read_json(path)
-    diff = [k for k in _COMPARED if _json_norm(old.get(k)) != _json_norm(manifest.get(k))]
+    diff = [k for k in _COMPARED if _json_norm(old.get(k, _BEFORE.get(k))) != _json_norm(manifest.get(k))]
     if diff and not force:
         raise ValueError(f"{out}: already holds a render with different {', '.join(diff)}; use another --out, "
                          "or --force to re-render it")
@@ -310,6 +330,8 @@ def _render_one(model, grid, march, view: _View, fdir: Path, pdir: Path, stem: s
                 depth_range, backend: str) -> tuple[dict, np.ndarray]:
     H, W = view.hw
     r = render_image(model, grid, march, view.K, view.c2w, H, W, chunk=cfg.chunk, backend=backend)
+    if view.color_Ab is not None:
+        r["rgb"] = r["rgb"] @ view.color_Ab[0].T + view.color_Ab[1]
     rgb8 = np.rint(np.clip(r["rgb"], 0.0, 1.0) * 255.0).astype(np.uint8)
     unc = {k: np.ascontiguousarray(r[k], dtype=np.float32) for k in UNC_KEYS}
     atomic_write_png(fdir / f"{stem}.depth.png", depth_to_png_mm(unc["depth"], unc["opacity"], cfg.opacity_threshold))
@@ -419,7 +441,7 @@ def _cli(args) -> int:
                        downscale=args.downscale, width=args.width, height=args.height, intrinsics=args.intrinsics,
                        opacity_threshold=args.opacity_threshold,
                        depth_range=tuple(args.depth_range) if args.depth_range else None, force=args.force,
-                       previews=not args.no_previews)
+                       previews=not args.no_previews, appearance=args.appearance)
     s = render_views(cfg)
     a = s["aggregate"]
     rate = f", {a['rays_per_s'] / 1e3:.1f}k rays/s ({a['views_per_minute']:.1f} views/min)" if a["n_rendered"] else ""
@@ -446,4 +468,7 @@ def register_cli(sub) -> None:
                    help="depth preview range in metres (default 0 to half the scene AABB diagonal)")
     p.add_argument("--force", action="store_true", help="re-render complete views; accept a folder of another render")
     p.add_argument("--no-previews", action="store_true", help="skip previews/")
+    p.add_argument("--appearance", choices=APPEARANCES, default="neutral",
+                   help="a fit with per-frame colour transforms: render the neutral colour (default) or each view "
+                   "with the mean transform of its nearest training cameras (the capture's exposure there)")
     p.set_defaults(func=_cli)

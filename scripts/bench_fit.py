@@ -43,7 +43,7 @@ def _row(name, overrides, args, q):
            "train_frames": summary["train_frames"], "image_hw": summary["image_hw"]}
     if overrides.get("backend") != "torch":
         ev = evaluate(EvalConfig(run=cfg.out, split="test", max_frames=args.eval_frames), progress=False)
-        res.update({k: ev[k] for k in ("psnr", "psnr_affine", "depth_mae_m", "depth_rmse_m", "depth_median_m",
+        res.update({k: ev[k] for k in ("psnr", "psnr_neutral", "psnr_affine", "appearance", "depth_mae_m", "depth_rmse_m", "depth_median_m",
                                       "depth_p95_m", "median_depth_mae_m", "median_depth_p95_m", "ause_color",
                                       "ause_color_random",
                                       "ause_depth", "ause_depth_random", "spearman_color", "spearman_depth",
@@ -110,13 +110,13 @@ def main(argv=None) -> int:
         if rows[0]["name"] == "default":
             rows[-1]["speedup_taichi_vs_torch_per_step"] = rows[-1]["seconds_per_step"] / rows[0]["seconds_per_step"]
     out = {"scene": args.scene or "demo", "kind": kind, "targets": TARGETS[kind], "rows": rows}
-    hdr = "| row | iters | train s | s/step | PSNR | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
+    hdr = "| row | iters | train s | s/step | PSNR (neutral · affine fit) | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
     print(hdr)
     print("|---" * (hdr.count("|") - 1) + "|")
     for r in rows:
         if "psnr" in r:
             print(f"| {r['name']} | {r['iters']} | {r['train_seconds']:.0f} | {r['seconds_per_step']:.3f} | "
-                  f"{r['psnr']:.2f} | {100 * r['depth_mae_m']:.2f} | {r['ause_color']:.3f} ({r['ause_color_random']:.3f}) | "
+                  f"{r['psnr']:.2f} ({r['psnr_neutral']:.2f} · {r['psnr_affine']:.2f}) | {100 * r['depth_mae_m']:.2f} | {r['ause_color']:.3f} ({r['ause_color_random']:.3f}) | "
                   f"{r['ause_depth']:.3f} ({r['ause_depth_random']:.3f}) | {r['peak_rss_gb']:.2f} |")
         else:
             print(f"| {r['name']} | {r['iters']} | {r['train_seconds']:.0f} | {r['seconds_per_step']:.3f} | - | - | - | - | "

@@ -267,6 +267,77 @@ def test_fit_with_per_frame_appearance_resumes_and_renders_neutral(tiny_scene, t
         tiny_cfg(tiny_scene, a, appearance="nerfw").validate()
 
 
+def test_nearest_appearance_is_the_mean_transform_of_the_nearest_training_cameras(tiny_scene, tmp_path):
+    """Known per-frame transforms put in a run's checkpoint: a camera at a training pose gets that frame's
+    (centred) transform with n = 1, the mean of its n nearest by centre distance + axis angle / 100 (m per
+    degree, brute force here) otherwise; a fit without appearance gives None; bad arguments are errors."""
+    from fastunc.fit import FrameColorAffine, nearest_appearance, train_cameras
+
+    out = tmp_path / "run"
+    fit(tiny_cfg(tiny_scene, out, iters=2, appearance="affine"), progress=False)
+    _, _, fcfg, ck = load_run(out)
+    g = torch.Generator().manual_seed(5)
+    app = FrameColorAffine(16)
+    with torch.no_grad():
+        app.A += 0.2 * torch.randn(16, 3, 3, generator=g)
+        app.b += 0.1 * torch.randn(16, 3, generator=g)
+    ck["appearance"] = app.state_dict()
+    A, b = (t.detach().numpy() for t in app.transforms())
+    _, own, _ = train_cameras(fcfg, ck)
+    A1, b1 = nearest_appearance(fcfg, ck, own, "scene", n=1)
+    assert A1.shape == (16, 3, 3) and b1.shape == (16, 3)
+    assert np.allclose(A1, A, atol=1e-6) and np.allclose(b1, b, atol=1e-6)
+    rng = np.random.default_rng(0)
+    cams = own[rng.integers(0, 16, 4)].copy()
+    cams[:, :3, 3] += rng.normal(0, 0.3, (4, 3))  # novel cameras near the trajectory
+    A3, b3 = nearest_appearance(fcfg, ck, cams, "scene", n=3)
+    for c, Ac, bc in zip(cams, A3, b3):
+        score = [np.linalg.norm(T[:3, 3] - c[:3, 3]) + np.degrees(np.arccos(np.clip(T[:3, 2] @ c[:3, 2], -1, 1))) / 100
+                 for T in own]
+        near = np.argsort(score)[:3]
+        assert np.allclose(Ac, A[near].mean(0), atol=1e-6) and np.allclose(bc, b[near].mean(0), atol=1e-6)
+    del ck["appearance"]
+    assert nearest_appearance(fcfg, ck, own, "scene") is None
+    with pytest.raises(ValueError, match="world"):
+        nearest_appearance(fcfg, ck, own, "camera")
+    with pytest.raises(ValueError, match="n must be"):
+        nearest_appearance(fcfg, ck, own, "field", n=0)
+    with pytest.raises(ValueError, match="appearance must be one of"):
+        EvalConfig(run=str(out), appearance="mean")
+
+
+def test_eval_colours_held_out_frames_by_their_nearest_training_cameras(tmp_path):
+    """A capture whose exposure follows the camera (a gain from 0.6 to 1.2 along the trajectory, as
+    auto-exposure does): the fit learns per-frame transforms, and held-out frames coloured by their
+    nearest training cameras' transforms score higher than the neutral colour; ``neutral`` makes the
+    neutral PSNR the headline, and a fit without appearance reports the two as one."""
+    import shutil
+
+    import imageio.v3 as iio
+
+    scene = make_demo_scene(tmp_path / "demo", width=40, height=30, n_train=24, n_test=4, supersample=1)
+    frames = load_scene(scene).frames
+    x = np.array([f.c2w[0, 3] for f in frames])
+    for f, xi in zip(frames, x):
+        gain = 0.6 + 0.6 * (xi - x.min()) / (x.max() - x.min())
+        path = scene / "frames" / f"{f.name}.color.png"
+        iio.imwrite(path, np.clip(iio.imread(path) * gain, 0, 255).astype(np.uint8))
+    out = tmp_path / "run"
+    fit(tiny_cfg(scene, out, iters=150, appearance="affine"), progress=False)
+    near = evaluate(EvalConfig(run=str(out), split="test"), progress=False)
+    neutral = evaluate(EvalConfig(run=str(out), split="test", appearance="neutral", json=str(tmp_path / "n.json")),
+                       progress=False)
+    assert near["appearance"] == "nearest" and neutral["appearance"] == "neutral"
+    assert near["psnr_neutral"] == pytest.approx(neutral["psnr"]) == pytest.approx(neutral["psnr_neutral"])
+    assert near["psnr_affine"] == pytest.approx(neutral["psnr_affine"])
+    assert near["psnr"] > near["psnr_neutral"] + 1.0, (near["psnr"], near["psnr_neutral"])
+    plain = tmp_path / "plain"
+    shutil.copytree(scene, tmp_path / "plain_scene")
+    fit(tiny_cfg(tmp_path / "plain_scene", plain, iters=2, appearance="none"), progress=False)
+    res = evaluate(EvalConfig(run=str(plain), split="test"), progress=False)
+    assert res["appearance"] == "neutral" and res["psnr"] == res["psnr_neutral"]
+
+
 def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
     import cv2
 

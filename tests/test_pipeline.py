@@ -159,6 +159,10 @@ def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp
     assert pl._resolved(m, tmp_path / "run") == pl._resolved({"candidates": {"x": str(tmp_path / "copy" / "fit")}},
                                                              tmp_path / "copy") == {"candidates.x": "RUN/fit"}
     assert "defaults" not in skipped(copy, cc)
+    # a field added since (absent from the marker) is not a changed default
+    added = json.loads((tmp_path / "run" / "stages" / "candidates.json").read_text())
+    assert pl._defaults_changed(added, {**added["resolved"], "new_field": 1}) == []
+    assert pl._defaults_changed(added, {**added["resolved"], "n": 7}) == ["n"]
     # a thread count is speed only
     assert pl._resolved({"a": {"threads": 2, "b": 1}}, tmp_path) == {"a.b": 1}
     # a marker written before markers recorded the config

@@ -268,10 +268,59 @@ def test_views_of_a_field_with_refined_cameras_are_posed_in_the_scenes_world(tin
     # and `fastunc eval` scores held-out frames where the field has them too
     from fastunc.nerf_eval import EvalConfig, evaluate
 
-    res = evaluate(EvalConfig(run=str(moved), split="train", max_frames=0), progress=False)
+    res = evaluate(EvalConfig(run=str(moved), split="train", max_frames=0, appearance="neutral"), progress=False)
     model, grid, fcfg, _ = load_run(moved)
     f0 = load_scene(scene, split="train").frames[0]
     r = render_image(model, grid, fcfg.march, f0.K, refined[0], *f0.hw, backend=fcfg.backend)
     assert res["poses_to_field_world"] is True and res["frames"][0] == f0.name
     assert res["per_frame_psnr"][0] == pytest.approx(psnr(np.clip(r["rgb"], 0, 1), f0.rgb.astype(np.float32) / 255.0),
                                                      abs=1e-6)
+
+
+def test_nearest_appearance_colours_each_view_like_its_nearest_training_frames(rendered, tiny_run, tmp_path, monkeypatch):
+    """A run with per-frame colour transforms (set by hand): ``appearance="nearest"`` writes each view's
+    colour as the neutral render under the mean transform of its nearest training frames (at a training
+    pose with n = 1 neighbour that is the frame's own); the uncertainty files are unchanged; a folder
+    rendered with one appearance refuses the other; a folder from before the field existed is neutral."""
+    from fastunc.fit import FrameColorAffine
+
+    run, scene = tiny_run
+    out, pfile, frames, _ = rendered
+    coloured = tmp_path / "run"
+    shutil.copytree(run, coloured)
+    ck = torch.load(coloured / "checkpoint.pt", weights_only=False)
+    app = FrameColorAffine(len(ck["train_frames"]))
+    with torch.no_grad():  # frame gains 0.6 .. 1.3 (centred to mean 1 by the class) and a blue offset
+        app.A += torch.diag_embed(torch.linspace(-0.4, 0.3, len(ck["train_frames"]))[:, None].expand(-1, 3))
+        app.b[:, 2] = torch.linspace(0.0, 0.1, len(ck["train_frames"]))
+    ck["appearance"] = app.state_dict()
+    torch.save(ck, coloured / "checkpoint.pt")
+    A, b = (t.detach().numpy() for t in app.transforms())
+    training = write_poses(tmp_path / "train.txt", np.stack([f.c2w for f in frames]), [f.name for f in frames])
+    neutral = render_views(RenderConfig(run=str(coloured), candidates=str(training), out=str(tmp_path / "n")),
+                           progress=False)
+    monkeypatch.setattr("fastunc.fit.APPEARANCE_NEIGHBOURS", 1)  # one neighbour: a training pose gets its own frame's
+    near = render_views(RenderConfig(run=str(coloured), candidates=str(training), out=str(tmp_path / "c"),
+                                     appearance="nearest"), progress=False)
+    assert json.loads((tmp_path / "c" / "render.json").read_text())["appearance"] == "nearest"
+    index = {n: i for i, n in enumerate(ck["train_frames"])}
+    model, grid, fcfg, _ = load_run(coloured)
+    for i, f in enumerate(frames):
+        r = render_image(model, grid, fcfg.march, f.K, f.c2w, *f.hw, backend=fcfg.backend)
+        j = index[f.name]
+        want = np.rint(np.clip(r["rgb"] @ A[j].T + b[j], 0, 1) * 255).astype(np.uint8)
+        got = read_rgb(tmp_path / "c" / "frames" / f"frame-{i:06d}.color.png")
+        assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
+        assert np.abs(got.astype(int) - read_rgb(tmp_path / "n" / "frames" / f"frame-{i:06d}.color.png")).mean() > 3
+    assert near["views"][0]["color_var_mean"] == pytest.approx(neutral["views"][0]["color_var_mean"])
+    with pytest.raises(ValueError, match="different appearance"):
+        render_views(RenderConfig(run=str(coloured), candidates=str(training), out=str(tmp_path / "c")), progress=False)
+    old = tmp_path / "old"  # a folder whose render.json predates the field: read as neutral, resumes
+    shutil.copytree(out, old)
+    manifest = json.loads((old / "render.json").read_text())
+    del manifest["appearance"]
+    (old / "render.json").write_text(json.dumps(manifest))
+    again = render_views(RenderConfig(run=str(run), candidates=str(pfile), out=str(old)), progress=False)
+    assert again["aggregate"]["n_rendered"] == 0
+    with pytest.raises(ValueError, match="appearance must be one of"):
+        RenderConfig(run=str(run), candidates=str(pfile), appearance="mean").validate()
