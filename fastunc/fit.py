@@ -347,11 +347,11 @@ def run_train_poses(ck: dict, names: list[str], c2w_N44: np.ndarray) -> np.ndarr
 def train_cameras(fcfg: "FitConfig", ck: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
     """A fit run's training frames: ``(names, scene poses [N, 4, 4], the cameras it trained with
     [N, 4, 4])`` — the two pose sets are the same unless the run refined its cameras."""
-    from .scene import load_scene
+    from .scene import scene_poses
 
-    scene = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"]))
-    own = np.stack([f.c2w for f in scene.frames])
-    return scene.names, own, run_train_poses(ck, scene.names, own)
+    names = list(ck["train_frames"])
+    own = scene_poses(fcfg.scene, names)  # the poses alone: no image is read
+    return names, own, run_train_poses(ck, names, own)
 
 
 def transfer_to_world(fcfg: "FitConfig", ck: dict, c2w_M44: np.ndarray, to: str) -> np.ndarray | None:

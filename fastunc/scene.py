@@ -93,6 +93,7 @@ __all__ = [
     "Scene",
     "load_scene",
     "split_names",
+    "scene_poses",
     "evenly_spaced",
     "load_spaced",
     "detect_layout",
@@ -637,6 +638,32 @@ _INDEXERS = {"frames": _index_frames, "7scenes": _index_7scenes, "tum": _index_t
 # loading
 
 
+def _pose_of(src: _Source) -> np.ndarray:
+    """[4, 4] camera-to-world of a frame (its pose file read now if the index deferred it)."""
+    return read_pose_matrix(src.pose) if isinstance(src.pose, Path) else src.pose
+
+
+def _index_of(path) -> tuple[str, Path, _Index]:
+    """``(layout, root folder, index)`` of a scene (nothing but the listing and pose metadata is read)."""
+    layout, where = detect_layout(path)
+    return layout, (where.parent if layout == "nerfstudio" else where), _INDEXERS[layout](where)
+
+
+def _named_sources(index: _Index, root: Path, names: list[str]) -> list[_Source]:
+    by_name = {s.name: s for s in index.sources}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ValueError(f"{root}: unknown frame names {unknown[:5]}")
+    return [by_name[n] for n in names]
+
+
+def scene_poses(path, names: list[str]) -> np.ndarray:
+    """[N, 4, 4] camera-to-world poses of the frames ``names`` of a scene, in that order, without
+    decoding any image (poses do not depend on ``downscale``); ValueError for an unknown name."""
+    _, root, index = _index_of(path)
+    return np.stack([_pose_of(s) for s in _named_sources(index, root, list(names))])
+
+
 def _load_frame(src: _Source, downscale: int, register: bool | str) -> Frame | None:
     """Read one frame; None (with a warning) when its depth is entirely invalid."""
     rgb = read_rgb(src.rgb)
@@ -647,7 +674,7 @@ def _load_frame(src: _Source, downscale: int, register: bool | str) -> Frame | N
     if src.hw is not None and rgb.shape[:2] != src.hw:
         raise ValueError(f"{src.rgb}: image is {rgb.shape[1]}x{rgb.shape[0]} but transforms.json says "
                          f"w={src.hw[1]}, h={src.hw[0]}")
-    c2w = read_pose_matrix(src.pose) if isinstance(src.pose, Path) else src.pose
+    c2w = _pose_of(src)
     K = src.K
     if register is True or (register == "auto" and src.seven_scenes and depth.shape == SEVEN_SCENES_HW):
         depth = register_depth_to_color(depth, src.K, SEVEN_SCENES_COLOR_K, SEVEN_SCENES_DEPTH_TO_COLOR,
@@ -672,8 +699,8 @@ def split_names(path, split: str) -> list[str]:
 
     Raises:
         FileNotFoundError: missing folder or layout.  ValueError: unknown ``split``."""
-    layout, where = detect_layout(path)
-    return _split_of(_INDEXERS[layout](where), where.parent if layout == "nerfstudio" else where, split)
+    _, root, index = _index_of(path)
+    return _split_of(index, root, split)
 
 
 def evenly_spaced(n: int, k: int) -> list[int]:
@@ -718,24 +745,18 @@ def load_scene(path, *, downscale: int = 1, split: str | None = None, every: int
         raise ValueError(f"every must be a positive integer, got {every}")
     if int(downscale) != downscale or downscale < 1:
         raise ValueError(f"downscale must be a positive integer, got {downscale}")
-    layout, where = detect_layout(path)
-    root = where.parent if layout == "nerfstudio" else where
-    index = _INDEXERS[layout](where)
+    layout, root, index = _index_of(path)
     if register_depth is True and layout not in ("frames", "7scenes"):
         raise ValueError(f"{root}: register_depth=True applies to 7-Scenes data only (layout {layout!r})")
-    by_name = {s.name: s for s in index.sources}
     if names is not None:
         if split is not None or every != 1:
             raise ValueError("load_scene: give either names or split/every, not both")
-        unknown = [n for n in names if n not in by_name]
-        if unknown:
-            raise ValueError(f"{root}: unknown frame names {unknown[:5]}")
         chosen = list(names)
     elif split is None:
         chosen = [s.name for s in index.sources][::every]
     else:
         chosen = _split_of(index, root, split)[::every]
-    sources = [by_name[n] for n in chosen]
+    sources = _named_sources(index, root, chosen)
     workers = max(1, min(4, os.cpu_count() or 1))
     with ThreadPoolExecutor(workers) as pool:  # image decoding releases the GIL
         results = pool.map(lambda s: _load_frame(s, downscale, register_depth), sources)

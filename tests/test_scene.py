@@ -553,3 +553,18 @@ def test_evenly_spaced_indices():
     assert evenly_spaced(6, 3) == [0, 2, 5] and evenly_spaced(10, 2) == [0, 9]
     assert evenly_spaced(4, 10) == [0, 1, 2, 3] and evenly_spaced(5, 0) == list(range(5))
     assert evenly_spaced(0, 3) == [] and evenly_spaced(7, 1) == [0]
+
+
+def test_scene_poses_reads_the_named_poses_without_any_image(tmp_path):
+    from fastunc.demo_scene import make_demo_scene
+    from fastunc.scene import scene_poses
+
+    scene = make_demo_scene(tmp_path / "demo", width=16, height=12, n_train=4, n_test=1, supersample=1)
+    frames = load_scene(scene).frames
+    names = [frames[2].name, frames[0].name]
+    for f in frames:  # no image is decoded (these would fail to): the index and the pose files alone
+        (scene / "frames" / f"{f.name}.color.png").write_bytes(b"not a png")
+        (scene / "frames" / f"{f.name}.depth.png").write_bytes(b"not a png")
+    np.testing.assert_array_equal(scene_poses(scene, names), np.stack([frames[2].c2w, frames[0].c2w]))
+    with pytest.raises(ValueError, match="unknown frame names"):
+        scene_poses(scene, ["frame-999999"])
