@@ -94,6 +94,18 @@ def bench_encode(n: int, repeats: int, gen: torch.Generator) -> dict:
         res[f"{name}_fwd_bwd_sps"] = n / _best_time(fwd_bwd, repeats)
     res["ratio"] = res["taichi_fwd_bwd_sps"] / res["torch_fwd_bwd_sps"]
     res["fwd_ratio"] = res["taichi_fwd_sps"] / res["torch_fwd_sps"]
+
+    def fwd_half():  # the float16-gather lever (issue 13), same points and table
+        with torch.no_grad():
+            hash_encode(x, table, aabb, cfg, table_half=True)
+
+    def fwd_bwd_half():
+        table.grad = None
+        out = hash_encode(x, table, aabb, cfg, table_half=True)
+        out.backward(torch.ones_like(out))
+
+    res["taichi_half_fwd_sps"] = n / _best_time(fwd_half, repeats)
+    res["taichi_half_fwd_bwd_sps"] = n / _best_time(fwd_bwd_half, repeats)
     return res
 
 
@@ -123,7 +135,7 @@ def bench_composite(n: int, repeats: int, gen: torch.Generator, per_ray: int = 6
     return res
 
 
-def _box_room(gen: torch.Generator, n_rays: int):
+def _box_room(gen: torch.Generator, n_rays: int, table_half: bool = False):
     """A 4 m box room: occupancy = a shell of cells at the walls; rays from near the centre with the
     wall distance as the depth guide."""
     from .unerf import FieldConfig, MarchConfig, UNeRF
@@ -137,18 +149,19 @@ def _box_room(gen: torch.Generator, n_rays: int):
     o = (torch.rand(n_rays, 3, generator=gen) - 0.5) * 0.5
     d = torch.nn.functional.normalize(torch.randn(n_rays, 3, generator=gen), dim=-1)
     t_wall = ((half * torch.sign(d) - o) / d).min(1).values
-    model = UNeRF(FieldConfig(), aabb, seed=0)
+    model = UNeRF(FieldConfig(table_half=table_half), aabb, seed=0)
     return model, grid, o.contiguous(), d.contiguous(), t_wall.contiguous(), MarchConfig()
 
 
-def bench_train_step(repeats: int, gen: torch.Generator, n_rays: int = 4096, backend: str = "taichi") -> dict:
+def bench_train_step(repeats: int, gen: torch.Generator, n_rays: int = 4096, backend: str = "taichi",
+                     table_half: bool = False) -> dict:
     """One U-NeRF training step: march + encode + MLP + composite + loss, forward and backward,
-    plus the Adam update."""
+    plus the Adam update (``table_half``: the float16-gather lever, :class:`FieldConfig`)."""
     from .unerf import render_rays
 
     from .fit import FitConfig, make_optimizer
 
-    model, grid, o, d, t_wall, march = _box_room(gen, n_rays)
+    model, grid, o, d, t_wall, march = _box_room(gen, n_rays, table_half)
     opt = make_optimizer(model, FitConfig(backend=backend))
     target = torch.rand(n_rays, 3, generator=gen)
     stats = {}
@@ -203,9 +216,13 @@ def run_kernel_bench(cfg: KernelBenchConfig, progress=print) -> dict:
     result["encode"] = result["encode_by_size"][f"2^{sizes[-1]}"]
     result["composite"] = result["composite_by_size"][f"2^{sizes[-1]}"]
     progress("train step ...")
-    ts = bench_train_step(max(repeats, 2), gen)
+    # the same rays for both table precisions (a fresh generator each)
+    ts = bench_train_step(max(repeats, 2), torch.Generator().manual_seed(cfg.seed + 1))
     result["train_step"] = ts
     result["train_step_sps"] = ts["sps"]
+    progress("train step (float16 table gathers) ...")
+    result["train_step_half"] = bench_train_step(max(repeats, 2), torch.Generator().manual_seed(cfg.seed + 1),
+                                                 table_half=True)
     if not cfg.quick:
         progress("train step (torch backend) ...")
         result["train_step_torch"] = bench_train_step(2, gen, backend="torch")
@@ -228,9 +245,15 @@ def format_table(res: dict) -> str:
         for size, r in res[f"{op}_by_size"].items():
             lines.append(f"| {op} | {size} | {r['taichi_fwd_sps']/1e6:.2f} | {r['torch_fwd_sps']/1e6:.2f} | "
                          f"{r['taichi_fwd_bwd_sps']/1e6:.2f} | {r['torch_fwd_bwd_sps']/1e6:.2f} | {r['ratio']:.1f}x |")
+            if "taichi_half_fwd_sps" in r:
+                lines.append(f"| encode, fp16 table | {size} | {r['taichi_half_fwd_sps']/1e6:.2f} | | "
+                             f"{r['taichi_half_fwd_bwd_sps']/1e6:.2f} | | |")
     ts = res["train_step"]
     lines += ["", f"train step (taichi): {ts['sps']/1e3:.0f}k samples/s, {ts['rays_per_s']/1e3:.1f}k rays/s, "
               f"{ts['samples_per_ray']:.1f} samples/ray, bf16 MLP: {ts['bf16_mlp']}"]
+    if "train_step_half" in res:
+        th = res["train_step_half"]
+        lines.append(f"train step (taichi, fp16 table gathers): {th['sps']/1e3:.0f}k samples/s ({th['sps']/ts['sps']:.2f}x)")
     if "train_step_torch" in res:
         tt = res["train_step_torch"]
         lines.append(f"train step (torch):  {tt['sps']/1e3:.0f}k samples/s ({ts['sps']/tt['sps']:.1f}x slower than taichi)")

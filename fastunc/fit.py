@@ -151,6 +151,8 @@ class FitConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         self.field.use_bf16()  # validates the option string
+        if not isinstance(self.field.table_half, bool):
+            raise ValueError(f"field.table_half must be true or false, got {self.field.table_half!r}")
         return self
 
     @classmethod

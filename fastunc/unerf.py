@@ -51,6 +51,7 @@ class FieldConfig:
     # demo +1.0 dB, RedKitchen level (docs/BENCHMARKS.md)
     svar_floor: float = 1e-4  # floor of the per-sample color variance
     bf16: str = "off"  # "auto" | "on" | "off": bf16 autocast of the MLPs (auto: CPUs with AMX)
+    table_half: bool = False  # gather the hash table from a float16 copy (fp32 master and gradient; docs/BENCHMARKS.md)
 
     @property
     def grid(self) -> HashGridConfig:
@@ -150,7 +151,8 @@ class UNeRF(nn.Module):
 
     def encode(self, x: torch.Tensor, backend: str = "taichi") -> torch.Tensor:
         """[S, 3] world positions -> [S, L*F] hash features."""
-        return hash_encode(x.contiguous(), self.table, self.aabb, self.cfg.grid, backend=backend)
+        return hash_encode(x.contiguous(), self.table, self.aabb, self.cfg.grid, backend=backend,
+                           table_half=self.cfg.table_half)
 
     def density(self, x: torch.Tensor, backend: str = "taichi") -> torch.Tensor:
         """[S, 3] world positions -> [S] densities (1/m)."""

@@ -16,6 +16,11 @@ a differentiable pose correction), w.r.t. the positions: the gradient of the tri
 inside each cell, zero where a point is clamped to the box (a separate point-parallel kernel, run
 only when asked for).
 
+Half-precision gathers (``table_half=True``): the forward and the position gradient read a float16
+copy of the table, rounded once per call (half the bytes per gathered row, as instant-NGP stores its
+table); the arithmetic stays in the table's dtype, and the table gradient, which never reads the
+table, is the same fp32 scatter-add into the full-precision master that the optimiser updates.
+
 Why not Taichi autodiff: see :mod:`fastunc.kernels.composite`; the backward here is a plain
 scatter-add written by hand (``ti.atomic_add``; on 2 CPU threads contention on the small, dense
 coarse levels costs little) and checked against finite differences and :func:`hash_encode_torch`.
@@ -102,7 +107,7 @@ class HashGridConfig:
         return (t * 2.0 - 1.0) * scale
 
 
-def _check_inputs(x, table, aabb, cfg):
+def _check_inputs(x, table, aabb, cfg, table_half=False):
     if not isinstance(cfg, HashGridConfig):
         raise ValueError(f"cfg must be a HashGridConfig, got {type(cfg).__name__}")
     check_tensor("table", table, dtype=(torch.float32, torch.float64), shape=(cfg.n_params, cfg.n_features))
@@ -110,6 +115,8 @@ def _check_inputs(x, table, aabb, cfg):
     check_tensor("aabb", aabb, dtype=table.dtype, shape=(6,), device=table.device)
     if not bool((aabb[3:] > aabb[:3]).all()):
         raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax) with max > min, got {aabb.tolist()}")
+    if not isinstance(table_half, bool):
+        raise ValueError(f"table_half must be True or False, got {table_half!r}")
 
 
 def hash_encode(
@@ -119,6 +126,7 @@ def hash_encode(
     cfg: HashGridConfig,
     *,
     backend: str = "taichi",
+    table_half: bool = False,
 ) -> torch.Tensor:
     """Encode world positions with a multiresolution hash grid.
 
@@ -129,6 +137,8 @@ def hash_encode(
         aabb: [6] ``(xmin, ymin, zmin, xmax, ymax, zmax)`` of the scene box.
         cfg: the grid's shape.
         backend: ``"taichi"`` or ``"torch"`` (:func:`hash_encode_torch`).
+        table_half: gather from a float16 rounding of ``table`` (module docstring); the gradient still
+            reaches ``table`` in its own dtype. Values beyond float16's range (65504) become inf.
 
     Returns:
         [N, L * F] features; column ``l * F + f`` is feature ``f`` of level ``l``.
@@ -138,12 +148,12 @@ def hash_encode(
         >>> feats = hash_encode(torch.rand(10, 3), cfg.init_table(), torch.tensor([0., 0, 0, 1, 1, 1]), cfg)
     """
     check_backend(backend)
-    _check_inputs(x, table, aabb, cfg)
+    _check_inputs(x, table, aabb, cfg, table_half)
     if backend == "torch":
-        return hash_encode_torch(x, table, aabb, cfg)
+        return hash_encode_torch(x, table, aabb, cfg, table_half=table_half)
     init_taichi()
     check_tensor("table", table, device=kernel_device())
-    return _HashEncode.apply(x, table, aabb, cfg)
+    return _HashEncode.apply(x, table, aabb, cfg, table_half)
 
 
 def _normalise(x, aabb):
@@ -155,9 +165,13 @@ def hash_encode_torch(
     table: torch.Tensor,  # [n_params, F]
     aabb: torch.Tensor,  # [6]
     cfg: HashGridConfig,
+    *,
+    table_half: bool = False,
 ) -> torch.Tensor:
     """Pure-PyTorch twin of :func:`hash_encode` (same signature and output; autograd backward)."""
-    _check_inputs(x, table, aabb, cfg)
+    _check_inputs(x, table, aabb, cfg, table_half)
+    if table_half:  # gather the rounded values, pass the gradient to the table unchanged
+        table = table + (table.detach().half().to(table.dtype) - table.detach())
     u = _normalise(x, aabb)
     outs = []
     corners = torch.tensor(
@@ -180,11 +194,12 @@ def hash_encode_torch(
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(dtype: torch.dtype, n_features: int):
+def _kernels(dtype: torch.dtype, n_features: int, table_half: bool = False):
     import taichi as ti
 
     real = ti.f32 if dtype == torch.float32 else ti.f64
     arr2 = ti.types.ndarray(dtype=real, ndim=2)
+    tarr2 = ti.types.ndarray(dtype=ti.f16, ndim=2) if table_half else arr2  # the gathered table
     iarr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
     F = n_features
 
@@ -216,7 +231,7 @@ def _kernels(dtype: torch.dtype, n_features: int):
         return p0, fr
 
     @ti.kernel
-    def fwd(u: arr2, table: arr2, levels: iarr2, out: arr2):
+    def fwd(u: arr2, table: tarr2, levels: iarr2, out: arr2):
         # level-major order: a thread sweeps consecutive (ray-coherent) points within one level, so
         # that level's table rows stay in cache (point-major order measured ~1.9x slower on CPU)
         for l, i in ti.ndrange(levels.shape[0], u.shape[0]):
@@ -231,7 +246,7 @@ def _kernels(dtype: torch.dtype, n_features: int):
                 w = (fr[0] if cx else 1.0 - fr[0]) * (fr[1] if cy else 1.0 - fr[1]) * (fr[2] if cz else 1.0 - fr[2])
                 row = off + corner_index(p0[0] + cx, p0[1] + cy, p0[2] + cz, res, size, dense)
                 for f in ti.static(range(F)):
-                    acc[f] += w * table[row, f]
+                    acc[f] += w * ti.cast(table[row, f], real)
             for f in ti.static(range(F)):
                 out[i, l * F + f] = acc[f]
 
@@ -276,7 +291,7 @@ def _kernels(dtype: torch.dtype, n_features: int):
                 scatter(u, levels, g_out, v_table, i, l, False)
 
     @ti.kernel
-    def bwd_pos(u: arr2, table: arr2, levels: iarr2, g_out: arr2, g_u: arr2):
+    def bwd_pos(u: arr2, table: tarr2, levels: iarr2, g_out: arr2, g_u: arr2):
         # d out / d u: per point (no races), every level's 8 corners; d w_c / d fr_a is the product
         # of the other two axes' factors with the sign of corner c along a, and d fr / d u = res
         for i in range(u.shape[0]):
@@ -295,7 +310,7 @@ def _kernels(dtype: torch.dtype, n_features: int):
                     row = off + corner_index(p0[0] + cx, p0[1] + cy, p0[2] + cz, res, size, dense)
                     dot = ti.cast(0.0, real)
                     for f in ti.static(range(F)):
-                        dot += g_out[i, l * F + f] * table[row, f]
+                        dot += g_out[i, l * F + f] * ti.cast(table[row, f], real)
                     r = ti.cast(res, real) * dot
                     gu[0] += r * (1.0 if cx else -1.0) * wy * wz
                     gu[1] += r * (1.0 if cy else -1.0) * wx * wz
@@ -308,33 +323,35 @@ def _kernels(dtype: torch.dtype, n_features: int):
 
 class _HashEncode(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, table, aabb, cfg):
-        fwd = _kernels(table.dtype, cfg.n_features)[0]
+    def forward(ctx, x, table, aabb, cfg, table_half):
+        fwd = _kernels(table.dtype, cfg.n_features, table_half)[0]
         levels = cfg.level_table(device=x.device)
         out = torch.empty((x.shape[0], cfg.out_dim), dtype=table.dtype, device=x.device)
         u = _normalise(x.detach(), aabb.detach()).contiguous()  # [N, 3] in [0, 1]
+        gathered = table.detach().half() if table_half else table.detach()
         if x.shape[0] > 0:
-            fwd(u, table.detach(), levels, out)
-        ctx.save_for_backward(u, levels, table, x, aabb)
-        ctx.cfg = cfg
+            fwd(u, gathered, levels, out)
+        # the position gradient gathers the same values (kept only when it will be asked for)
+        ctx.save_for_backward(u, levels, gathered if x.requires_grad else None, x, aabb)
+        ctx.cfg, ctx.table_half, ctx.table_shape = cfg, table_half, table.shape
         return out
 
     @staticmethod
     def backward(ctx, g_out):
-        u, levels, table, x, aabb = ctx.saved_tensors
-        _, bwd_atomic, bwd_by_level, bwd_pos = _kernels(g_out.dtype, ctx.cfg.n_features)
+        u, levels, gathered, x, aabb = ctx.saved_tensors
+        _, bwd_atomic, bwd_by_level, bwd_pos = _kernels(g_out.dtype, ctx.cfg.n_features, ctx.table_half)
         g_out = g_out.contiguous()
         v_table = g_x = None
         if ctx.needs_input_grad[1]:
             bwd = bwd_atomic if kernel_device().type == "cuda" else bwd_by_level
-            v_table = torch.zeros(table.shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
+            v_table = torch.zeros(ctx.table_shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
             if u.shape[0] > 0:
                 bwd(u, levels, g_out, v_table)
         if ctx.needs_input_grad[0]:
             g_u = torch.zeros_like(u)
             if u.shape[0] > 0:
-                bwd_pos(u, table.detach().contiguous(), levels, g_out, g_u)
+                bwd_pos(u, gathered.contiguous(), levels, g_out, g_u)
             lo, hi = aabb[:3], aabb[3:]
             inside = ((x >= lo) & (x <= hi)).to(g_u.dtype)  # the clamp to the box passes no gradient
             g_x = g_u * inside / (hi - lo)
-        return g_x, v_table, None, None
+        return g_x, v_table, None, None, None

@@ -142,6 +142,8 @@ def test_bad_run_folders_and_configs(tmp_path):
         FitConfig(zeta=2.0).validate()
     with pytest.raises(ValueError, match="distortion"):
         FitConfig(distortion=-0.1).validate()
+    with pytest.raises(ValueError, match="table_half"):
+        FitConfig.from_dict({"field": {"table_half": "yes"}}).validate()
     bad = tmp_path / "c.json"
     bad.write_text("{\n  \"iters\": 3,\n}")
     with pytest.raises(ValueError, match="c.json:3"):

@@ -94,6 +94,51 @@ def test_position_gradient_matches_twin(dtype, rtol, seed):
     assert (grads[0][~outside] != 0).float().mean() > 0.99
 
 
+@pytest.mark.parametrize("dtype,rtol", [(torch.float32, RTOL_F32), (torch.float64, RTOL_F64)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_half_table_gathers_the_rounded_table_and_keeps_the_full_gradient(dtype, rtol, seed):
+    # table_half: the features are those of the table rounded to float16 (the full-precision kernel on a
+    # pre-rounded table, and the twin), the table gradient is the full-precision one (it never reads the
+    # table), and the position gradient is that of the rounded table; points outside the box included
+    cfg = HashGridConfig(n_levels=8, n_features=4, log2_table_size=12, base_resolution=8, finest_resolution=256)
+    aabb = torch.tensor([0.5, -2.0, -1.0, 3.5, 1.0, 0.5], dtype=dtype)
+    x0 = points(4000, dtype, seed, aabb)
+    g = torch.Generator().manual_seed(seed + 20)
+    table0 = torch.randn(cfg.n_params, cfg.n_features, generator=g, dtype=dtype) * 1e-2
+    table0[:7, 0] = torch.tensor([0.0, 1e-7, -3e-5, 6.1e-5, 1.0, -2.0**-24, 65504.0], dtype=dtype)  # subnormal, max
+    rounded = table0.half().to(dtype)
+    assert (rounded != table0).float().mean() > 0.9  # the rounding is real for these values
+    cot = torch.randn(x0.shape[0], cfg.out_dim, generator=g, dtype=dtype)
+
+    def run(fn, table_in, half):
+        x = x0.clone().requires_grad_()
+        table = table_in.clone().requires_grad_()
+        out = fn(x, table, aabb, cfg, table_half=half) if half else fn(x, table, aabb, cfg)
+        gx, gt = torch.autograd.grad((out * cot).sum(), (x, table))
+        return out.detach(), gx, gt
+
+    half_k = run(hash_encode, table0, True)
+    half_twin = run(hash_encode_torch, table0, True)
+    full_on_rounded = run(hash_encode, rounded, False)
+    full = run(hash_encode, table0, False)
+    for a, b in zip(half_k, half_twin):
+        assert rel_err(a, b) < rtol
+    for a, b in zip(half_k, full_on_rounded):
+        assert torch.equal(a, b)  # same kernel arithmetic on the same gathered values
+    assert torch.equal(half_k[2], full[2])  # the table gradient does not depend on the table
+    assert not torch.equal(half_k[0], full[0])
+
+
+def test_half_table_position_gradcheck_float64():
+    aabb = torch.tensor([-1.0, -0.5, 0.0, 1.0, 1.5, 3.0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(4)
+    x = (aabb[:3] + (0.02 + 0.96 * torch.rand(30, 3, generator=g, dtype=torch.float64)) * (aabb[3:] - aabb[:3]))
+    x.requires_grad_()
+    table = torch.randn(SMALL.n_params, 2, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda xx: hash_encode(xx, table, aabb, SMALL, table_half=True), [x],
+                                    eps=1e-7, atol=1e-6)
+
+
 def test_table_only_backward_skips_positions():
     aabb = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
     x = torch.rand(50, 3)
@@ -168,3 +213,5 @@ def test_bad_input_names_the_argument():
         hash_encode(x, table, aabb, {"n_levels": 6})
     with pytest.raises(ValueError, match="backend"):
         hash_encode(x, table, aabb, SMALL, backend="numpy")
+    with pytest.raises(ValueError, match="table_half"):
+        hash_encode(x, table, aabb, SMALL, table_half="yes")

@@ -112,3 +112,22 @@ def test_ray_gradients_match_the_torch_twin_and_finite_differences():
         ref = render_rays(model, grid, o, d, march, prune=False)
     out = render_rays(model, grid, o.clone().requires_grad_(), d, march, prune=False)
     assert torch.allclose(out.color.detach(), ref.color, atol=1e-6)
+
+
+def test_half_table_field_renders_its_table_rounded_to_float16():
+    # FieldConfig.table_half: the same field renders as the full-precision field whose table is rounded to
+    # float16 (colour, depth and both variances), and the loss still reaches the fp32 master table
+    model, grid, o, d, march = small_setup()
+    half = UNeRF(FieldConfig(**{**model.cfg.__dict__, "table_half": True}), model.aabb, seed=1)
+    half.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        model.table.copy_(model.table.half().float())
+    full_out = render_rays(model, grid, o, d, march, prune=False)
+    half_out = render_rays(half, grid, o, d, march, prune=False)
+    for a, b in [(full_out.color, half_out.color), (full_out.depth, half_out.depth),
+                 (full_out.color_var, half_out.color_var), (full_out.depth_var, half_out.depth_var)]:
+        assert torch.equal(a, b)
+    (full_out.color.sum() + full_out.depth.sum()).backward()
+    (half_out.color.sum() + half_out.depth.sum()).backward()
+    assert half.table.grad.dtype == torch.float32 and half.table.grad.abs().sum() > 0
+    assert torch.equal(half.table.grad, model.table.grad)
