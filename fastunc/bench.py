@@ -1,15 +1,18 @@
 """Kernel benchmark: Taichi kernels vs their PyTorch twins, and one full U-NeRF training step.
 
-``fastunc bench-kernels [--quick] [--json PATH]`` and ``scripts/bench_kernels.py`` call
-:func:`run_kernel_bench`. Throughput is in samples per second (sps), best of a few repeats,
-on the threads :func:`fastunc.threads.num_threads` allows.
+``fastunc bench-kernels [--quick] [--field NAME:KEY=VAL[,KEY=VAL]] [--json PATH]`` and
+``scripts/bench_kernels.py`` call :func:`run_kernel_bench`. Throughput is in samples per second (sps),
+best of a few repeats, on the threads :func:`fastunc.threads.num_threads` allows. Each ``--field``
+variant (:class:`fastunc.unerf.FieldConfig` fields, e.g. ``fp16:table_half=true`` or
+``L8F4:n_levels=8,n_features=4``) times the same training step on the same rays beside the default.
 """
 
 from __future__ import annotations
 
+import json
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import torch
 
 from .io import atomic_write_json
@@ -24,6 +27,26 @@ class KernelBenchConfig:
     sizes_log2: tuple[int, ...] = (18, 19, 20)  # sample counts to time
     repeats: int = 3  # best-of repeats per measurement
     seed: int = 0
+    field_variants: dict = field(default_factory=dict)  # name -> FieldConfig overrides, timed in the train step
+
+
+def parse_overrides(spec: str, flag: str = "--row") -> tuple[str, dict]:
+    """``NAME:key=val,key=val`` -> (NAME, {key: val}); values parsed as JSON where they parse.
+
+    Raises ``SystemExit`` naming ``flag`` and the offending item (a command-line error)."""
+    name, _, body = spec.partition(":")
+    if not name or not body:
+        raise SystemExit(f"{flag} {spec!r}: expected NAME:KEY=VAL[,KEY=VAL]")
+    overrides = {}
+    for item in body.split(","):
+        key, eq, val = item.partition("=")
+        if not eq or not key.strip():
+            raise SystemExit(f"{flag} {spec!r}: {item!r} is not KEY=VAL")
+        try:
+            overrides[key.strip()] = json.loads(val)
+        except json.JSONDecodeError:
+            overrides[key.strip()] = val
+    return name, overrides
 
 
 def _best_time(fn, repeats: int) -> float:
@@ -135,7 +158,7 @@ def bench_composite(n: int, repeats: int, gen: torch.Generator, per_ray: int = 6
     return res
 
 
-def _box_room(gen: torch.Generator, n_rays: int, table_half: bool = False):
+def _box_room(gen: torch.Generator, n_rays: int, field_overrides: dict | None = None):
     """A 4 m box room: occupancy = a shell of cells at the walls; rays from near the centre with the
     wall distance as the depth guide."""
     from .unerf import FieldConfig, MarchConfig, UNeRF
@@ -149,19 +172,19 @@ def _box_room(gen: torch.Generator, n_rays: int, table_half: bool = False):
     o = (torch.rand(n_rays, 3, generator=gen) - 0.5) * 0.5
     d = torch.nn.functional.normalize(torch.randn(n_rays, 3, generator=gen), dim=-1)
     t_wall = ((half * torch.sign(d) - o) / d).min(1).values
-    model = UNeRF(FieldConfig(table_half=table_half), aabb, seed=0)
+    model = UNeRF(FieldConfig(**(field_overrides or {})), aabb, seed=0)
     return model, grid, o.contiguous(), d.contiguous(), t_wall.contiguous(), MarchConfig()
 
 
 def bench_train_step(repeats: int, gen: torch.Generator, n_rays: int = 4096, backend: str = "taichi",
-                     table_half: bool = False) -> dict:
+                     field_overrides: dict | None = None) -> dict:
     """One U-NeRF training step: march + encode + MLP + composite + loss, forward and backward,
-    plus the Adam update (``table_half``: the float16-gather lever, :class:`FieldConfig`)."""
+    plus the Adam update (``field_overrides``: :class:`fastunc.unerf.FieldConfig` fields of the field)."""
     from .unerf import render_rays
 
     from .fit import FitConfig, make_optimizer
 
-    model, grid, o, d, t_wall, march = _box_room(gen, n_rays, table_half)
+    model, grid, o, d, t_wall, march = _box_room(gen, n_rays, field_overrides)
     opt = make_optimizer(model, FitConfig(backend=backend))
     target = torch.rand(n_rays, 3, generator=gen)
     stats = {}
@@ -216,13 +239,15 @@ def run_kernel_bench(cfg: KernelBenchConfig, progress=print) -> dict:
     result["encode"] = result["encode_by_size"][f"2^{sizes[-1]}"]
     result["composite"] = result["composite_by_size"][f"2^{sizes[-1]}"]
     progress("train step ...")
-    # the same rays for both table precisions (a fresh generator each)
+    # the same rays for the default and every field variant (a fresh generator each)
     ts = bench_train_step(max(repeats, 2), torch.Generator().manual_seed(cfg.seed + 1))
     result["train_step"] = ts
     result["train_step_sps"] = ts["sps"]
-    progress("train step (float16 table gathers) ...")
-    result["train_step_half"] = bench_train_step(max(repeats, 2), torch.Generator().manual_seed(cfg.seed + 1),
-                                                 table_half=True)
+    result["train_step_variants"] = {}
+    for name, overrides in cfg.field_variants.items():
+        progress(f"train step ({name}: {overrides}) ...")
+        v = bench_train_step(max(repeats, 2), torch.Generator().manual_seed(cfg.seed + 1), field_overrides=overrides)
+        result["train_step_variants"][name] = {**v, "field": overrides}
     if not cfg.quick:
         progress("train step (torch backend) ...")
         result["train_step_torch"] = bench_train_step(2, gen, backend="torch")
@@ -251,9 +276,9 @@ def format_table(res: dict) -> str:
     ts = res["train_step"]
     lines += ["", f"train step (taichi): {ts['sps']/1e3:.0f}k samples/s, {ts['rays_per_s']/1e3:.1f}k rays/s, "
               f"{ts['samples_per_ray']:.1f} samples/ray, bf16 MLP: {ts['bf16_mlp']}"]
-    if "train_step_half" in res:
-        th = res["train_step_half"]
-        lines.append(f"train step (taichi, fp16 table gathers): {th['sps']/1e3:.0f}k samples/s ({th['sps']/ts['sps']:.2f}x)")
+    for name, v in res.get("train_step_variants", {}).items():
+        lines.append(f"train step (taichi, {name}: {v['field']}): {v['sps']/1e3:.0f}k samples/s, "
+                     f"{v['rays_per_s']/1e3:.1f}k rays/s ({v['sps']/ts['sps']:.2f}x the default)")
     if "train_step_torch" in res:
         tt = res["train_step_torch"]
         lines.append(f"train step (torch):  {tt['sps']/1e3:.0f}k samples/s ({ts['sps']/tt['sps']:.1f}x slower than taichi)")
@@ -267,12 +292,23 @@ def format_table(res: dict) -> str:
 
 def add_arguments(p) -> None:
     p.add_argument("--quick", action="store_true", help="2^18 samples only (under 45 s)")
+    p.add_argument("--field", action="append", default=[], metavar="NAME:KEY=VAL[,KEY=VAL]",
+                   help="also time the train step with these FieldConfig fields (repeatable)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
 
 
 def run_cli(args) -> int:
     """Run, print the table, optionally write JSON (``fastunc bench-kernels`` and the script)."""
-    res = run_kernel_bench(KernelBenchConfig(quick=args.quick), progress=lambda m: print(m, flush=True))
+    from .unerf import FieldConfig
+
+    variants = dict(parse_overrides(spec, "--field") for spec in args.field)
+    for name, overrides in variants.items():
+        try:
+            FieldConfig(**overrides)
+        except TypeError as e:
+            raise SystemExit(f"--field {name}: {e}") from None
+    res = run_kernel_bench(KernelBenchConfig(quick=args.quick, field_variants=variants),
+                           progress=lambda m: print(m, flush=True))
     print(format_table(res))
     if args.json:
         atomic_write_json(args.json, res)

@@ -13,12 +13,13 @@ depth MAE, AUSE (colour/depth vs random), train seconds and peak RSS of its own 
 """
 
 import argparse
-import json
 import multiprocessing as mp
 import resource
 import sys
 import time
 from pathlib import Path
+
+from fastunc.bench import parse_overrides
 
 TARGETS = {
     "demo": {"psnr": 30.0, "depth_mae_m": 0.01, "train_seconds": 180.0},
@@ -63,23 +64,6 @@ def run_row(name, overrides, args):
     return res
 
 
-def _parse_row(spec: str) -> tuple[str, dict]:
-    """``NAME:key=val,key=val`` -> (NAME, {key: val}); values parsed as JSON where they parse."""
-    name, _, body = spec.partition(":")
-    if not name or not body:
-        raise SystemExit(f"--row {spec!r}: expected NAME:KEY=VAL[,KEY=VAL]")
-    overrides = {}
-    for item in body.split(","):
-        key, eq, val = item.partition("=")
-        if not eq:
-            raise SystemExit(f"--row {spec!r}: {item!r} is not KEY=VAL")
-        try:
-            overrides[key.strip()] = json.loads(val)
-        except json.JSONDecodeError:
-            overrides[key.strip()] = val
-    return name, overrides
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=None, help="scene folder (default: demo scene)")
@@ -96,9 +80,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write results as JSON")
     args = ap.parse_args(argv)
     kind = "redkitchen" if args.scene and "redkitchen" in str(args.scene) else "demo"
+    specs = [parse_overrides(spec) for spec in args.row]  # a bad --row fails before any fit
     rows = [] if args.no_default else [run_row("default", {}, args)]
-    for spec in args.row:
-        name, overrides = _parse_row(spec)
+    for name, overrides in specs:
         rows.append(run_row(name, overrides, args))
     if args.ablations:
         rows.append(run_row("zeta0", {"zeta": 0.0, "zeta_depth": 0.0}, args))

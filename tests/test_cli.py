@@ -43,3 +43,13 @@ def test_kernel_public_api():
 
     for name in k.__all__:
         assert hasattr(k, name), name
+
+
+def test_override_specs_parse_json_values_and_name_the_flag():
+    from fastunc.bench import parse_overrides
+
+    assert parse_overrides("L8F4:n_levels=8, n_features=4,table_half=true,bf16=off") == (
+        "L8F4", {"n_levels": 8, "n_features": 4, "table_half": True, "bf16": "off"})
+    for bad in ("noname", ":x=1", "a:x", "a:=3"):
+        with pytest.raises(SystemExit, match="--field"):
+            parse_overrides(bad, "--field")
