@@ -103,32 +103,22 @@ def bench_encode(n: int, repeats: int, gen: torch.Generator) -> dict:
     x = _coherent_points(n, gen)
     table = cfg.init_table(gen).requires_grad_()
     res = {}
-    for name, fn in (("taichi", hash_encode), ("torch", hash_encode_torch)):
+    # "taichi_half": the float16-gather lever (issue 13), same points and table
+    for name, fn, kw in (("taichi", hash_encode, {}), ("torch", hash_encode_torch, {}),
+                         ("taichi_half", hash_encode, {"table_half": True})):
         def fwd():
             with torch.no_grad():
-                fn(x, table, aabb, cfg)
+                fn(x, table, aabb, cfg, **kw)
 
         def fwd_bwd():
             table.grad = None
-            out = fn(x, table, aabb, cfg)
+            out = fn(x, table, aabb, cfg, **kw)
             out.backward(torch.ones_like(out))
 
         res[f"{name}_fwd_sps"] = n / _best_time(fwd, repeats)
         res[f"{name}_fwd_bwd_sps"] = n / _best_time(fwd_bwd, repeats)
     res["ratio"] = res["taichi_fwd_bwd_sps"] / res["torch_fwd_bwd_sps"]
     res["fwd_ratio"] = res["taichi_fwd_sps"] / res["torch_fwd_sps"]
-
-    def fwd_half():  # the float16-gather lever (issue 13), same points and table
-        with torch.no_grad():
-            hash_encode(x, table, aabb, cfg, table_half=True)
-
-    def fwd_bwd_half():
-        table.grad = None
-        out = hash_encode(x, table, aabb, cfg, table_half=True)
-        out.backward(torch.ones_like(out))
-
-    res["taichi_half_fwd_sps"] = n / _best_time(fwd_half, repeats)
-    res["taichi_half_fwd_bwd_sps"] = n / _best_time(fwd_bwd_half, repeats)
     return res
 
 
