@@ -159,7 +159,7 @@ def test_distortion_gradient_alone_float64_and_its_descent():
     D = composite(s, rgb, sv, t, dl, info)[5]
     (g,) = torch.autograd.grad(D.sum(), s)
     D2 = composite((sig - 1e-3 * g).clamp(min=0), rgb, sv, t, dl, info)[5]
-    assert float(D2.sum()) < float(D.sum())
+    assert float(D2.detach().sum()) < float(D.detach().sum())
 
 
 def test_gradcheck_finite_differences_float64():
