@@ -62,15 +62,18 @@ def test_kernel_matches_twin(dtype, rtol, seed):
     assert rel_err(res[0][1], res[1][1]) < rtol
 
 
-def test_gradcheck_positions_float64():
+@pytest.mark.parametrize("table_half,seed", [(False, 3), (True, 4)])
+def test_gradcheck_positions_float64(table_half, seed):
     # position gradients (camera refinement): finite differences on random points strictly inside
-    # the box, away from the box faces (the clamp kinks there); the table's gradient is checked above
+    # the box, away from the box faces (the clamp kinks there); the table's gradient is checked above.
+    # table_half: the same check through the float16-rounded gathers
     aabb = torch.tensor([-1.0, -0.5, 0.0, 1.0, 1.5, 3.0], dtype=torch.float64)
-    g = torch.Generator().manual_seed(3)
+    g = torch.Generator().manual_seed(seed)
     x = (aabb[:3] + (0.02 + 0.96 * torch.rand(30, 3, generator=g, dtype=torch.float64)) * (aabb[3:] - aabb[:3]))
     x.requires_grad_()
     table = torch.randn(SMALL.n_params, 2, generator=g, dtype=torch.float64)
-    assert torch.autograd.gradcheck(lambda xx: hash_encode(xx, table, aabb, SMALL), [x], eps=1e-7, atol=1e-6)
+    assert torch.autograd.gradcheck(lambda xx: hash_encode(xx, table, aabb, SMALL, table_half=table_half), [x],
+                                    eps=1e-7, atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype,rtol", [(torch.float32, RTOL_F32), (torch.float64, RTOL_F64)])
@@ -113,7 +116,7 @@ def test_half_table_gathers_the_rounded_table_and_keeps_the_full_gradient(dtype,
     def run(fn, table_in, half):
         x = x0.clone().requires_grad_()
         table = table_in.clone().requires_grad_()
-        out = fn(x, table, aabb, cfg, table_half=half) if half else fn(x, table, aabb, cfg)
+        out = fn(x, table, aabb, cfg, table_half=half)
         gx, gt = torch.autograd.grad((out * cot).sum(), (x, table))
         return out.detach(), gx, gt
 
@@ -127,16 +130,6 @@ def test_half_table_gathers_the_rounded_table_and_keeps_the_full_gradient(dtype,
         assert torch.equal(a, b)  # same kernel arithmetic on the same gathered values
     assert torch.equal(half_k[2], full[2])  # the table gradient does not depend on the table
     assert not torch.equal(half_k[0], full[0])
-
-
-def test_half_table_position_gradcheck_float64():
-    aabb = torch.tensor([-1.0, -0.5, 0.0, 1.0, 1.5, 3.0], dtype=torch.float64)
-    g = torch.Generator().manual_seed(4)
-    x = (aabb[:3] + (0.02 + 0.96 * torch.rand(30, 3, generator=g, dtype=torch.float64)) * (aabb[3:] - aabb[:3]))
-    x.requires_grad_()
-    table = torch.randn(SMALL.n_params, 2, generator=g, dtype=torch.float64)
-    assert torch.autograd.gradcheck(lambda xx: hash_encode(xx, table, aabb, SMALL, table_half=True), [x],
-                                    eps=1e-7, atol=1e-6)
 
 
 def test_table_only_backward_skips_positions():
