@@ -90,6 +90,7 @@ class TrainConfig:
     steps: int = 3000
     restart: float = 0.5  # a warm restart: after ``steps``, a second cycle of restart × steps steps with a fresh
     # Adam, its own LR schedule and no L1 phase (0 = one cycle); what finetuning the net on the real frames again does
+    restarts: int = 1  # how many such warm restarts follow the first cycle (each restart × steps steps)
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule (each cycle in proportion)
     batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
@@ -141,7 +142,7 @@ class TrainConfig:
         for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames", "view_color_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("downscale", "eval_every", "threads", "batch_size"):
+        for name in ("downscale", "eval_every", "threads", "batch_size", "restarts"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.restart < 0:
@@ -569,9 +570,10 @@ def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str,
 
 
 def cycles(cfg: TrainConfig) -> list[int]:
-    """Steps of each LR cycle of a training: ``[steps]``, or ``[steps, round(restart × steps)]``."""
+    """Steps of each LR cycle of a training: ``[steps]``, or ``[steps]`` followed by ``restarts`` cycles of
+    ``round(restart × steps)``."""
     second = int(round(cfg.restart * cfg.steps))
-    return [int(cfg.steps)] + ([second] if second > 0 else [])
+    return [int(cfg.steps)] + ([second] * int(cfg.restarts) if second > 0 else [])
 
 
 def _lr_factor(progress: float) -> float:
@@ -717,7 +719,8 @@ def run_train(cfg: TrainConfig) -> Path:
         step, elapsed0 = int(resume_ckpt["step"]), float(resume_ckpt.get("train_seconds", 0.0))
         cycle, cycle_start = int(resume_ckpt.get("cycle", 0)), int(resume_ckpt.get("cycle_start", 0))
         if cycle >= len(lengths):
-            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart} "
+            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart}, "
+                             f"restarts={cfg.restarts} "
                              f"gives {len(lengths)} cycle(s)")
         log.info("resume: %s at step %d (cycle %d/%d)", ckpt_file, step, cycle + 1, len(lengths))
 
@@ -886,7 +889,7 @@ def _train_cmd(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         scene=args.scene, out=args.out, split=args.split, every=args.every, downscale=args.downscale,
         extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps,
-        restart=(0.0 if args.init else d.restart) if args.restart is None else args.restart,
+        restart=(0.0 if args.init else d.restart) if args.restart is None else args.restart, restarts=args.restarts,
         minutes=args.minutes, batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
@@ -928,6 +931,8 @@ def register_cli(subparsers) -> None:
     t.add_argument("--restart", type=float, default=None,
                    help=f"a second LR cycle of RESTART × steps steps (fresh Adam, no L1 phase) after the first; "
                         f"0 = one cycle (default {d.restart}, or 0 with --init: a finetuning is one cycle)")
+    t.add_argument("--restarts", type=int, default=d.restarts,
+                   help="how many warm-restart cycles of RESTART × steps follow the first (default %(default)s)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

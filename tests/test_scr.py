@@ -632,6 +632,38 @@ def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(de
         run_train(replace(cut, restart=0.0, resume=True))
     with pytest.raises(ValueError, match="restart"):
         replace(cfg, restart=-0.5)
+    with pytest.raises(ValueError, match="restarts"):
+        replace(cfg, restarts=-1)
+
+
+def test_more_warm_restarts_are_more_cycles_each_as_a_finetuning(demo, tmp_path, monkeypatch):
+    """restarts = 2: the first cycle, then two cycles of restart × steps, each with a fresh Adam, its own
+    schedule and no L1 phase; the LR sequence of training once and finetuning twice; restarts = 0 is one cycle."""
+    import fastunc.scr_train as st
+
+    flags = []
+    real_loss = st._loss_and_error
+
+    def loss_recording(*a, **kw):
+        flags.append(kw["l1"])
+        return real_loss(*a, **kw)
+
+    monkeypatch.setattr(st, "_loss_and_error", loss_recording)
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "three"), steps=6, seed=2, eval_split="",
+                      **{**TINY, "every": 5, "log_every": 1, "restart": 0.5, "restarts": 2, "l1_warmup": 0.5})
+    assert st.cycles(cfg) == [6, 3, 3] and st.cycles(replace(cfg, restarts=0)) == [6]
+    run_train(cfg)
+    _, ck = load_checkpoint(tmp_path / "three")
+    assert ck["step"] == 12 and ck["final"] and (ck["cycle"], ck["cycle_start"]) == (2, 9)
+    assert {float(s["step"]) for s in ck["optimizer"]["state"].values()} == {3.0}  # Adam restarted at step 9
+    assert flags == [True] * 3 + [False] * 9
+    lrs = _lrs(tmp_path / "three")
+    one = replace(cfg, out=str(tmp_path / "one"), restarts=0)
+    run_train(one)
+    ft = replace(one, out=str(tmp_path / "ft"), init=str(tmp_path / "one"), steps=3, l1_warmup=0.0)
+    run_train(ft)
+    assert lrs == pytest.approx(_lrs(tmp_path / "one") + 2 * _lrs(tmp_path / "ft"), rel=1e-12)
+    assert lrs[9:] == lrs[6:9] and lrs[9] == pytest.approx(0.1 * cfg.lr)  # the third cycle warms up from its start again
 
 
 def test_time_budget_splits_between_the_two_cycles(demo, tmp_path):
