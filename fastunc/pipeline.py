@@ -316,7 +316,8 @@ def _train(tc) -> dict:
     tc = dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file())
     run_train(tc)
     _, ck = load_checkpoint(tc.out)
-    return {"steps": int(ck["step"]), "cycles": cycles(tc), "train_seconds": float(ck["train_seconds"]),
+    ran = dataclasses.replace(tc, restarts=ck["train_config"].get("restarts", 1))  # as resolved (older runs: 1)
+    return {"steps": int(ck["step"]), "cycles": cycles(ran), "train_seconds": float(ck["train_seconds"]),
             "n_views": int(ck["n_views"]), "n_real": int(ck["n_real"]), "resumed": tc.resume}
 
 

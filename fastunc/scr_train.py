@@ -90,7 +90,8 @@ class TrainConfig:
     steps: int = 3000
     restart: float = 0.5  # a warm restart: after ``steps``, a second cycle of restart × steps steps with a fresh
     # Adam, its own LR schedule and no L1 phase (0 = one cycle); what finetuning the net on the real frames again does
-    restarts: int = 1  # how many such warm restarts follow the first cycle (each restart × steps steps)
+    restarts: int | None = None  # how many such warm restarts follow the first cycle (each restart × steps
+    # steps); None = auto (resolve_restarts): 1, or SPARSE_RESTARTS with fewer than SPARSE_FRAMES real frames
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule (each cycle in proportion)
     batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
@@ -142,7 +143,9 @@ class TrainConfig:
         for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames", "view_color_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("downscale", "eval_every", "threads", "batch_size", "restarts"):
+        if self.restarts is not None and int(self.restarts) < 0:
+            raise ValueError(f"restarts: must be >= 0 or None (auto), got {self.restarts}")
+        for name in ("downscale", "eval_every", "threads", "batch_size"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.restart < 0:
@@ -571,7 +574,9 @@ def plot_curves(curves: dict[str, list[dict]], out: str | Path, title: str,
 
 def cycles(cfg: TrainConfig) -> list[int]:
     """Steps of each LR cycle of a training: ``[steps]``, or ``[steps]`` followed by ``restarts`` cycles of
-    ``round(restart × steps)``."""
+    ``round(restart × steps)`` (``restarts`` resolved: :func:`resolve_restarts`)."""
+    if cfg.restarts is None:
+        raise ValueError("cycles: restarts is auto (None); resolve it first (resolve_restarts)")
     second = int(round(cfg.restart * cfg.steps))
     return [int(cfg.steps)] + ([second] * int(cfg.restarts) if second > 0 else [])
 
@@ -610,6 +615,22 @@ def resolve_batch(cfg: TrainConfig, width: int, images: int = AUTO_BATCH_IMAGES)
     crop = cfg.crop or min(1.0, AUTO_CROP_PX / float(width))
     batch = cfg.batch_size or max(1, int(round(images / crop**2)))
     return dataclasses.replace(cfg, crop=crop, batch_size=batch)
+
+
+#: Fewer real frames than this and the auto ``restarts`` is SPARSE_RESTARTS: measured on RedKitchen ds2, a
+#: base on 125 frames is on its plateau after 3000 + 1500 steps (one more real-only cycle moves the test
+#: median by −0.02 to −0.13 cm), one on 32 frames is not (−0.48 to −0.62 cm; a third cycle −0.33, −0.37) and
+#: the views' margin over the control grows with the third cycle (docs/RESULTS.md, fourteenth session).
+SPARSE_FRAMES = 64
+SPARSE_RESTARTS = 2
+
+
+def resolve_restarts(cfg: TrainConfig, n_real: int) -> TrainConfig:
+    """``cfg`` with ``restarts = None`` (auto) resolved for ``n_real`` real training frames: 1 warm
+    restart, or :data:`SPARSE_RESTARTS` below :data:`SPARSE_FRAMES` frames.  A set value is kept."""
+    if cfg.restarts is not None:
+        return cfg
+    return dataclasses.replace(cfg, restarts=SPARSE_RESTARTS if n_real < SPARSE_FRAMES else 1)
 
 
 def resolve_precision(precision: str) -> str:
@@ -672,7 +693,9 @@ def run_train(cfg: TrainConfig) -> Path:
         tc = resume_ckpt.get("train_config") or {}
         cfg = dataclasses.replace(cfg, crop=cfg.crop or float(tc.get("crop") or 1.0),
                                   batch_size=cfg.batch_size or int(tc.get("batch_size") or 0))
-    cfg = resolve_batch(cfg, frames[0].rgb.shape[1])
+        if cfg.restarts is None and tc.get("restarts") is not None:
+            cfg = dataclasses.replace(cfg, restarts=int(tc["restarts"]))
+    cfg = resolve_restarts(resolve_batch(cfg, frames[0].rgb.shape[1]), len(frames))
     log.info("batch: %d %s a step", cfg.batch_size,
              "whole images" if cfg.crop >= 1.0 else f"crops of {cfg.crop:.2f} × the side")
     src = resume_ckpt or init_ckpt
@@ -932,7 +955,8 @@ def register_cli(subparsers) -> None:
                    help=f"a second LR cycle of RESTART × steps steps (fresh Adam, no L1 phase) after the first; "
                         f"0 = one cycle (default {d.restart}, or 0 with --init: a finetuning is one cycle)")
     t.add_argument("--restarts", type=int, default=d.restarts,
-                   help="how many warm-restart cycles of RESTART × steps follow the first (default %(default)s)")
+                   help=f"how many warm-restart cycles of RESTART × steps follow the first (default: auto, 1, or "
+                        f"{SPARSE_RESTARTS} with fewer than {SPARSE_FRAMES} real frames)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

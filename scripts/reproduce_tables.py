@@ -302,15 +302,15 @@ class Reproduction:
 
     def _record_base(self, report: dict) -> None:
         configs = stage_configs(self.cfg)
-        scr, ft = configs["scr"], configs["finetune"]
+        ft = configs["finetune"]
         self.results["pipeline_seconds"] = report["total_stage_seconds"]
         for s in report["stages"]:
             self.results["seconds"][f"pipeline: {s['stage']}"] = s["seconds"]
         by_net = {r["net"]: r["summary"] for r in report["results"]}
+        scr_run = read_json(self.base / "stages" / "scr.json")["summary"]  # as it ran (restarts resolved)
         self.results.setdefault("info", {}).update({
-            "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k,
-            "n_real": read_json(self.base / "stages" / "scr.json")["summary"]["n_real"],
-            "scr_steps": " + ".join(str(n) for n in cycles(scr)), "finetune_steps": ft.steps,
+            "every": self.cfg.every, "downscale": self.cfg.downscale, "k": self.cfg.k, "n_real": scr_run["n_real"],
+            "scr_steps": " + ".join(str(n) for n in scr_run.get("cycles") or [scr_run["steps"]]), "finetune_steps": ft.steps,
             "n_candidates": report["candidates"].get("n"),
             "n_queries": by_net["real"].get("n_queries"), "selected": report["selection"]["counts"]})
         self._record("escrnet", 0, by_net["real"], "", None)
@@ -353,7 +353,8 @@ def train_once(tc, name: str) -> float | None:
     done = Path(tc.out) / "done.json"
     if done.is_file():
         return None
-    _say(f"train {name} -> {tc.out} ({' + '.join(str(n) for n in cycles(tc))} steps, loss {tc.loss})")
+    steps = " + ".join(str(n) for n in cycles(tc)) if tc.restarts is not None else f"{tc.steps} + auto restarts"
+    _say(f"train {name} -> {tc.out} ({steps} steps, loss {tc.loss})")
     t0 = time.perf_counter()
     run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
     seconds = time.perf_counter() - t0

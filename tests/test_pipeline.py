@@ -12,6 +12,7 @@ from fastunc import pipeline as pl
 from fastunc.cli import main
 from fastunc.demo_scene import make_demo_scene
 from fastunc.pipeline import PipelineConfig, run_pipeline
+from fastunc.scr_train import SPARSE_RESTARTS
 
 TINY = {
     "every": 3,  # 4 of 12 training frames
@@ -104,10 +105,12 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert ft["extra"] == [str(out / "select" / "selection.json")] and ft["init"] == str(out / "scr")
     ctl = json.loads((out / "control" / "config.json").read_text())
     assert ctl["extra"] == [] and ctl["init"] == str(out / "scr") and ctl["steps"] == ft["steps"] == 20
-    # the base trains two LR cycles (40, then a warm restart of 20: TrainConfig.restart); the arms one
+    # the base trains LR cycles of 40, then warm restarts of 20 (TrainConfig.restart): 4 real frames are
+    # sparse, so two of them (restarts auto: scr_train.resolve_restarts); the arms one cycle
     assert ctl["restart"] == ft["restart"] == 0.0
-    assert report["results"][0]["data"] == "4 real frames (40 + 20 steps)" and "(40 + 20 steps)" in md
-    assert json.loads((out / "stages" / "scr.json").read_text())["summary"]["steps"] == 60
+    assert json.loads((out / "scr" / "config.json").read_text())["restarts"] == SPARSE_RESTARTS == 2
+    assert report["results"][0]["data"] == "4 real frames (40 + 20 + 20 steps)" and "(40 + 20 + 20 steps)" in md
+    assert json.loads((out / "stages" / "scr.json").read_text())["summary"]["steps"] == 80
 
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)

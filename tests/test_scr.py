@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from fastunc import cli
+import fastunc.scr_train as st
 from fastunc.demo_scene import make_demo_scene
 from fastunc.evidential import kappa_from_variance
 from fastunc.localize import LocalizeConfig, run_localize
@@ -30,7 +31,7 @@ from fastunc.scr_train import (
 )
 
 TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10,
-            restart=0.0)  # one LR cycle unless a test asks for the warm restart
+            restart=0.0, restarts=1)  # one LR cycle unless a test asks for the warm restart(s)
 
 
 @pytest.fixture(scope="module")
@@ -360,13 +361,15 @@ def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
     assert rc == 0
     net, ckpt = load_checkpoint(run)
     assert not net.evidential and ckpt["train_config"]["loss"] == "l1"
-    # from scratch the CLI trains the default two cycles (3 + 2 steps); with --init one, unless told
-    assert (ckpt["train_config"]["restart"], ckpt["step"]) == (TrainConfig(scene="").restart, 5)
+    # from scratch the CLI trains the default cycles: 6 real frames are sparse, so two warm restarts (3 + 2 + 2
+    # steps: resolve_restarts); with --init one cycle, unless told
+    tc = ckpt["train_config"]
+    assert (tc["restart"], tc["restarts"], ckpt["step"]) == (TrainConfig(scene="").restart, st.SPARSE_RESTARTS, 3 + 2 * 2)
     small = ["--loss", "l1", "--steps", "2", "--every", "4", "--downscale", "1", "--batch-size", "2"]
     assert cli.main(["scr", "train", str(demo), "--out", str(tmp_path / "ft"), "--init", str(run), *small]) == 0
     assert load_checkpoint(tmp_path / "ft")[1]["step"] == 2
     assert cli.main(["scr", "train", str(demo), "--out", str(tmp_path / "ft2"), "--init", str(run), *small,
-                     "--restart", "1"]) == 0
+                     "--restart", "1", "--restarts", "1"]) == 0
     assert load_checkpoint(tmp_path / "ft2")[1]["step"] == 4
     rc = cli.main(["localize", str(run), str(demo), "--mode", "confident", "--out", str(tmp_path / "x")])
     assert rc == 2 and "evidential" in capsys.readouterr().err
@@ -533,8 +536,6 @@ def test_rendered_views_colour_is_checked_against_the_nearest_real_frames(demo, 
 
 def _train_killed_at_first_checkpoint(cfg: TrainConfig, monkeypatch) -> None:
     """Train ``cfg`` until its first mid-run checkpoint is written, then die (as a killed job would)."""
-    import fastunc.scr_train as st
-
     real_save = st.save_checkpoint
 
     def save_then_die(path, payload):
@@ -594,8 +595,6 @@ def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(de
     """steps + restart: after the first cycle a fresh Adam and a new 1-cycle schedule, without the L1
     phase: the same LR and loss sequence as training one cycle and then finetuning it (restart 0,
     l1_warmup 0) for restart × steps; resumable inside the second cycle."""
-    import fastunc.scr_train as st
-
     flags = []
     real_loss = st._loss_and_error
 
@@ -636,11 +635,23 @@ def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(de
         replace(cfg, restarts=-1)
 
 
+def test_auto_restarts_add_a_cycle_below_the_sparse_frame_count():
+    """restarts = None resolves by the real frame count: 1 warm restart from SPARSE_FRAMES frames up,
+    SPARSE_RESTARTS below; a set value is kept; cycles() refuses an unresolved config."""
+    cfg = TrainConfig(scene="", steps=10, restart=0.5)
+    assert cfg.restarts is None
+    with pytest.raises(ValueError, match="resolve"):
+        st.cycles(cfg)
+    assert st.cycles(st.resolve_restarts(cfg, st.SPARSE_FRAMES)) == [10, 5]
+    assert st.cycles(st.resolve_restarts(cfg, st.SPARSE_FRAMES - 1)) == [10] + [5] * st.SPARSE_RESTARTS
+    assert st.SPARSE_RESTARTS > 1
+    assert st.resolve_restarts(replace(cfg, restarts=0), 3).restarts == 0
+    assert st.cycles(st.resolve_restarts(replace(cfg, restart=0.0), 3)) == [10]  # no restart: one cycle
+
+
 def test_more_warm_restarts_are_more_cycles_each_as_a_finetuning(demo, tmp_path, monkeypatch):
     """restarts = 2: the first cycle, then two cycles of restart × steps, each with a fresh Adam, its own
     schedule and no L1 phase; the LR sequence of training once and finetuning twice; restarts = 0 is one cycle."""
-    import fastunc.scr_train as st
-
     flags = []
     real_loss = st._loss_and_error
 
