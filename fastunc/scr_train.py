@@ -619,8 +619,9 @@ def resolve_batch(cfg: TrainConfig, width: int, images: int = AUTO_BATCH_IMAGES)
 
 #: Fewer real frames than this and the auto ``restarts`` is SPARSE_RESTARTS: measured on RedKitchen ds2, a
 #: base on 125 frames is on its plateau after 3000 + 1500 steps (one more real-only cycle moves the test
-#: median by −0.02 to −0.13 cm), one on 32 frames is not (−0.48 to −0.62 cm; a third cycle −0.33, −0.37) and
-#: the views' margin over the control grows with the third cycle (docs/RESULTS.md, fourteenth session).
+#: median by −0.02 to −0.13 cm), one on 32 frames is not (−0.48 to −0.62 cm; after a third cycle −0.26 on
+#: average, after a fourth +0.07); the third cycle makes both arms and the views' margin best (a fourth is on
+#: the plateau but 1–2 points lower at 5 cm): docs/RESULTS.md, fourteenth session.
 SPARSE_FRAMES = 64
 SPARSE_RESTARTS = 2
 
