@@ -694,8 +694,8 @@ def run_train(cfg: TrainConfig) -> Path:
         tc = resume_ckpt.get("train_config") or {}
         cfg = dataclasses.replace(cfg, crop=cfg.crop or float(tc.get("crop") or 1.0),
                                   batch_size=cfg.batch_size or int(tc.get("batch_size") or 0))
-        if cfg.restarts is None and tc.get("restarts") is not None:
-            cfg = dataclasses.replace(cfg, restarts=int(tc["restarts"]))
+        if cfg.restarts is None:  # auto: the count the run started with (checkpoints from before the field: 1)
+            cfg = dataclasses.replace(cfg, restarts=int(tc.get("restarts", 1)))
     cfg = resolve_restarts(resolve_batch(cfg, frames[0].rgb.shape[1]), len(frames))
     log.info("batch: %d %s a step", cfg.batch_size,
              "whole images" if cfg.crop >= 1.0 else f"crops of {cfg.crop:.2f} × the side")

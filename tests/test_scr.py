@@ -649,6 +649,25 @@ def test_auto_restarts_add_a_cycle_below_the_sparse_frame_count():
     assert st.cycles(st.resolve_restarts(replace(cfg, restart=0.0), 3)) == [10]  # no restart: one cycle
 
 
+def test_auto_restarts_resume_with_the_count_the_run_started_with(demo, tmp_path, monkeypatch):
+    """restarts auto on 5 sparse frames: resolved once and saved; a resumed run keeps it, and a checkpoint
+    from before the field (no ``restarts`` in its config) resumes as the one restart it was trained with."""
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "auto"), steps=4, seed=3, eval_split="",
+                      **{**TINY, "every": 5, "restart": 0.5, "restarts": None, "ckpt_every": 5})
+    _train_killed_at_first_checkpoint(cfg, monkeypatch)
+    ck_file = tmp_path / "auto" / "checkpoint.pt"
+    ck = torch.load(ck_file, weights_only=False)
+    assert (ck["step"], ck["n_real"], ck["train_config"]["restarts"]) == (5, 5, st.SPARSE_RESTARTS)
+    old = {**ck, "train_config": {k: v for k, v in ck["train_config"].items() if k != "restarts"}}
+    (tmp_path / "old").mkdir()
+    st.save_checkpoint(tmp_path / "old" / "checkpoint.pt", old)
+    run_train(replace(cfg, resume=True))
+    assert load_checkpoint(tmp_path / "auto")[1]["step"] == 4 + 2 * st.SPARSE_RESTARTS
+    run_train(replace(cfg, out=str(tmp_path / "old"), resume=True))
+    _, ck = load_checkpoint(tmp_path / "old")
+    assert (ck["step"], ck["train_config"]["restarts"]) == (4 + 2, 1)
+
+
 def test_more_warm_restarts_are_more_cycles_each_as_a_finetuning(demo, tmp_path, monkeypatch):
     """restarts = 2: the first cycle, then two cycles of restart × steps, each with a fresh Adam, its own
     schedule and no L1 phase; the LR sequence of training once and finetuning twice; restarts = 0 is one cycle."""
