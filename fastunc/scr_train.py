@@ -621,7 +621,7 @@ def resolve_batch(cfg: TrainConfig, width: int, images: int = AUTO_BATCH_IMAGES)
 #: base on 125 frames is on its plateau after 3000 + 1500 steps (one more real-only cycle moves the test
 #: median by −0.02 to −0.13 cm), one on 32 frames is not (−0.48 to −0.62 cm; after a third cycle −0.26 on
 #: average, after a fourth +0.07); the third cycle makes both arms and the views' margin best (a fourth is on
-#: the plateau but 1–2 points lower at 5 cm): docs/RESULTS.md, fourteenth session.
+#: the plateau but 0.3–1.9 points lower at 5 cm): docs/RESULTS.md, fourteenth session.
 SPARSE_FRAMES = 64
 SPARSE_RESTARTS = 2
 
