@@ -591,10 +591,9 @@ def _lrs(run) -> list[float]:
     return [json.loads(line)["lr"] for line in (run / "history.jsonl").read_text().splitlines()]
 
 
-def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(demo, tmp_path, monkeypatch):
-    """steps + restart: after the first cycle a fresh Adam and a new 1-cycle schedule, without the L1
-    phase: the same LR and loss sequence as training one cycle and then finetuning it (restart 0,
-    l1_warmup 0) for restart × steps; resumable inside the second cycle."""
+def _record_l1_flags(monkeypatch) -> tuple[list[bool], object]:
+    """Patch the training loss to record, per step, whether it ran the L1 phase; returns (the flags list,
+    the real loss function, to restore)."""
     flags = []
     real_loss = st._loss_and_error
 
@@ -603,6 +602,14 @@ def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(de
         return real_loss(*a, **kw)
 
     monkeypatch.setattr(st, "_loss_and_error", loss_recording)
+    return flags, real_loss
+
+
+def test_warm_restart_is_a_second_cycle_as_finetuning_the_net_again_would_run(demo, tmp_path, monkeypatch):
+    """steps + restart: after the first cycle a fresh Adam and a new 1-cycle schedule, without the L1
+    phase: the same LR and loss sequence as training one cycle and then finetuning it (restart 0,
+    l1_warmup 0) for restart × steps; resumable inside the second cycle."""
+    flags, real_loss = _record_l1_flags(monkeypatch)
     cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "two"), steps=8, seed=1, eval_split="",
                       **{**TINY, "every": 5, "log_every": 1, "restart": 0.5, "l1_warmup": 0.5})
     assert st.cycles(cfg) == [8, 4] and st.cycles(replace(cfg, restart=0.0)) == [8]
@@ -671,14 +678,7 @@ def test_auto_restarts_resume_with_the_count_the_run_started_with(demo, tmp_path
 def test_more_warm_restarts_are_more_cycles_each_as_a_finetuning(demo, tmp_path, monkeypatch):
     """restarts = 2: the first cycle, then two cycles of restart × steps, each with a fresh Adam, its own
     schedule and no L1 phase; the LR sequence of training once and finetuning twice; restarts = 0 is one cycle."""
-    flags = []
-    real_loss = st._loss_and_error
-
-    def loss_recording(*a, **kw):
-        flags.append(kw["l1"])
-        return real_loss(*a, **kw)
-
-    monkeypatch.setattr(st, "_loss_and_error", loss_recording)
+    flags, _ = _record_l1_flags(monkeypatch)
     cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "three"), steps=6, seed=2, eval_split="",
                       **{**TINY, "every": 5, "log_every": 1, "restart": 0.5, "restarts": 2, "l1_warmup": 0.5})
     assert st.cycles(cfg) == [6, 3, 3] and st.cycles(replace(cfg, restarts=0)) == [6]
