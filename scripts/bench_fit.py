@@ -27,6 +27,11 @@ TARGETS = {
 }
 
 
+def _mean_last(history, key, n=4):
+    vals = [h[key] for h in history[-n:] if key in h]
+    return sum(vals) / len(vals) if vals else None
+
+
 def _row(name, overrides, args, q):
     from fastunc.fit import FitConfig, fit
     from fastunc.nerf_eval import EvalConfig, evaluate
@@ -41,7 +46,11 @@ def _row(name, overrides, args, q):
     wall = time.perf_counter() - t0
     res = {"name": name, "overrides": overrides, "iters": cfg.iters, "fit_wall_seconds": wall,
            "train_seconds": summary["train_seconds"], "seconds_per_step": summary["train_seconds"] / cfg.iters,
-           "train_frames": summary["train_frames"], "image_hw": summary["image_hw"]}
+           "train_frames": summary["train_frames"], "image_hw": summary["image_hw"],
+           # the last logged training batch, each frame through its own learned colour transform and pose
+           # (mean of the last 4 logged batches: one batch of 4096 rays varies by ~0.3 dB)
+           "train_psnr_batch": _mean_last(summary["history"], "psnr"),
+           "train_depth_mae_batch_m": _mean_last(summary["history"], "depth_mae_m")}
     if overrides.get("backend") != "torch":
         ev = evaluate(EvalConfig(run=cfg.out, split="test", max_frames=args.eval_frames), progress=False)
         res.update({k: ev[k] for k in ("psnr", "psnr_neutral", "psnr_affine", "appearance", "depth_mae_m", "depth_rmse_m", "depth_median_m",
@@ -94,16 +103,16 @@ def main(argv=None) -> int:
         if rows[0]["name"] == "default":
             rows[-1]["speedup_taichi_vs_torch_per_step"] = rows[-1]["seconds_per_step"] / rows[0]["seconds_per_step"]
     out = {"scene": args.scene or "demo", "kind": kind, "targets": TARGETS[kind], "rows": rows}
-    hdr = "| row | iters | train s | s/step | PSNR (neutral · affine fit) | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
+    hdr = "| row | iters | train s | s/step | train PSNR | PSNR (neutral · affine fit) | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
     print(hdr)
     print("|---" * (hdr.count("|") - 1) + "|")
     for r in rows:
         if "psnr" in r:
             print(f"| {r['name']} | {r['iters']} | {r['train_seconds']:.0f} | {r['seconds_per_step']:.3f} | "
-                  f"{r['psnr']:.2f} ({r['psnr_neutral']:.2f} · {r['psnr_affine']:.2f}) | {100 * r['depth_mae_m']:.2f} | {r['ause_color']:.3f} ({r['ause_color_random']:.3f}) | "
+                  f"{r['train_psnr_batch'] or 0:.2f} | {r['psnr']:.2f} ({r['psnr_neutral']:.2f} · {r['psnr_affine']:.2f}) | {100 * r['depth_mae_m']:.2f} | {r['ause_color']:.3f} ({r['ause_color_random']:.3f}) | "
                   f"{r['ause_depth']:.3f} ({r['ause_depth_random']:.3f}) | {r['peak_rss_gb']:.2f} |")
         else:
-            print(f"| {r['name']} | {r['iters']} | {r['train_seconds']:.0f} | {r['seconds_per_step']:.3f} | - | - | - | - | "
+            print(f"| {r['name']} | {r['iters']} | {r['train_seconds']:.0f} | {r['seconds_per_step']:.3f} | - | - | - | - | - | "
                   f"{r['peak_rss_gb']:.2f} |  (taichi is {r.get('speedup_taichi_vs_torch_per_step', 0):.1f}x faster per step)")
     if args.json:
         from fastunc.io import atomic_write_json
