@@ -558,6 +558,19 @@ def _gen(seed: int, it: int, stream: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + it) * 7 + stream)
 
 
+# options added after runs were made whose new default changes what an existing field renders: a
+# checkpoint written before the option existed keeps the behaviour it was trained with
+_LEGACY_DEFAULTS = {"march": {"exit_sample": False}}
+
+
+def _with_legacy_defaults(saved: dict) -> dict:
+    d = dict(saved)
+    for section, values in _LEGACY_DEFAULTS.items():
+        if isinstance(d.get(section), dict):
+            d[section] = {**values, **d[section]}
+    return d
+
+
 def load_run(run_dir, *, map_grid: bool = True) -> tuple[UNeRF, OccupancyGrid, FitConfig, dict]:
     """Load a fit run: ``(model, grid, config, checkpoint)``; clear errors for bad folders."""
     run = Path(run_dir)
@@ -570,7 +583,7 @@ def load_run(run_dir, *, map_grid: bool = True) -> tuple[UNeRF, OccupancyGrid, F
     for key in ("config", "model", "grid", "iteration"):
         if key not in ck:
             raise ValueError(f"{ck_path}: not a fastunc fit checkpoint (missing {key!r})")
-    cfg = FitConfig.from_dict(ck["config"], where=str(ck_path))
+    cfg = FitConfig.from_dict(_with_legacy_defaults(ck["config"]), where=str(ck_path))
     model = UNeRF(cfg.field, ck["model"]["aabb"], seed=cfg.seed)
     model.load_state_dict(ck["model"])
     grid = OccupancyGrid.from_state_dict(ck["grid"])

@@ -81,6 +81,7 @@ class MarchConfig:
     guide_std: float = 0.015  # std of the measured depth (m)
     guide_step: float = 0.01  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
+    exit_sample: bool = False  # end unstopped rays on an opaque sample where they leave the box (render_rays)
 
 
 class _TruncExp(torch.autograd.Function):
@@ -259,8 +260,72 @@ def render_rays(
         sigma, rgb, svar = model(x, ray_sh[ri], backend=backend)
     c = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), samples.t, samples.deltas,
                   samples.packed_info, t_thresh=march.t_thresh, backend=backend)
-    return RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion, c.depth_median,
-                           samples.n_samples)
+    out = RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion, c.depth_median,
+                          samples.n_samples)
+    if march.exit_sample:
+        # rays with a measured depth end behind it (see far above): they take no exit sample
+        out = with_exit_sample(out, model, grid.aabb, origins, dirs, ray_sh, march.far,
+                               None if guide_t is None else guide_t <= 0, backend)
+    return out
+
+
+def box_exit(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor) -> torch.Tensor:
+    """[R] distance along unit rays ``origins`` [R, 3] + t ``dirs`` [R, 3] to where they leave the box
+    ``aabb`` [6] (0 for a ray that starts outside and misses it, or is already past it)."""
+    lo, hi = aabb[:3], aabb[3:]
+    d = dirs.detach()
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t_exit = torch.maximum((lo - origins.detach()) * inv, (hi - origins.detach()) * inv).amin(1)
+    return t_exit.clamp(min=0.0)
+
+
+def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, origins: torch.Tensor,
+                     dirs: torch.Tensor, ray_sh: torch.Tensor, far: float, mask: torch.Tensor | None = None,
+                     backend: str = "taichi") -> RayBundleOutput:
+    """Composite one opaque sample behind each ray's last one: where the ray leaves the scene box.
+
+    Unexplained mass ``1 - O`` (a ray through cells no depth ever marked: a surface only the colour
+    cameras saw, or a held-out view of a region no training view covered) otherwise renders black at
+    depth 0. Indoors the box is fitted to the depth, so its faces lie near the walls; the exit point
+    ``x_e = o + t_e d`` (``t_e`` = :func:`box_exit`, at most ``far``) takes that mass with the field's
+    own colour ``c_e`` and variance ``s_e`` there (its density is ignored: alpha = 1), trained by the
+    training rays that reach the box. ``mask`` [R] bool: the rays that get one (None: all).
+    The compositing is :func:`append_exit_sample`.
+    """
+    t_e = box_exit(origins, dirs, aabb).clamp(max=far)
+    x_e = origins + (t_e - 1e-4).clamp(min=0.0)[:, None] * dirs  # just inside the box
+    _, c_e, s_e = model(x_e, ray_sh, backend=backend)
+    return append_exit_sample(out, c_e, s_e, t_e, mask)
+
+
+def append_exit_sample(out: RayBundleOutput, c_e: torch.Tensor, s_e: torch.Tensor, t_e: torch.Tensor,
+                       mask: torch.Tensor | None = None) -> RayBundleOutput:
+    """The composited rays ``out`` with one more, opaque sample appended: colour ``c_e`` [R, 3], colour
+    variance ``s_e`` [R], distance ``t_e`` [R] (beyond the ray's samples); only where ``mask`` [R] (bool).
+
+    With ``T = 1 - O`` (0 where not ``mask``)::
+
+        C' = C + T c_e      V_c' = V_c + T^2 s_e      z' = z + T t_e
+        V_z' = sum w (t - z')^2 + T (t_e - z')^2      (from V_z: sum w t^2 = V_z + z^2 (2 - O))
+
+    i.e. :mod:`fastunc.kernels.composite`'s formulas over the samples plus this one (tests/test_unerf.py).
+    The median depth becomes ``t_e`` where ``O < 1/2`` (the appended sample holds the median); elsewhere
+    it stays the field's (the median of its own weights; with the sample appended it would be the first
+    sample whose cumulative weight reaches 1/2 instead of O/2: the same surface for O near 1).
+    ``opacity`` stays the field's own ``O``, so :func:`unobserved_variance` and the rendered views'
+    opacity masks still flag these pixels. ``distortion`` is the field samples' own. Differentiable
+    w.r.t. ``c_e``, ``s_e`` and, through ``T``, the field's weights.
+    """
+    O, z = out.opacity, out.depth
+    T = (1.0 - O).clamp(min=0.0)
+    if mask is not None:
+        T = torch.where(mask, T, torch.zeros_like(T))
+    z2 = z + T * t_e
+    sum_wt2 = out.depth_var + z * z * (2.0 - O)
+    var_z = (sum_wt2 - 2.0 * z2 * z + z2 * z2 * O + T * (t_e - z2) ** 2).clamp(min=0.0)
+    med = torch.where((O < 0.5) & (T > 0), t_e.to(out.depth_median.dtype), out.depth_median)
+    return RayBundleOutput(out.color + T[:, None] * c_e, out.color_var + T * T * s_e, z2, var_z, O,
+                           out.distortion, med.detach(), out.n_samples, out.extras)
 
 
 def camera_rays(K: torch.Tensor, c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor):

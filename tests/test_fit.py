@@ -421,3 +421,48 @@ def test_fit_with_pose_refinement_resumes_and_writes_refined_poses(tiny_scene, t
     assert np.allclose(read_poses(c / "poses_refined.txt")[1], orig, atol=1e-6)
     with pytest.raises(ValueError, match="pose_lr"):
         tiny_cfg(tiny_scene, a, pose_lr=-1.0).validate()
+
+
+def test_a_checkpoint_from_before_the_exit_sample_renders_as_it_was_trained(tiny_scene, tmp_path):
+    # MarchConfig.exit_sample changes what a field renders: a run saved before the option existed (its
+    # config has no such key) loads with it off, whatever the current default; a run that has it keeps it
+    out = tmp_path / "run"
+    fit(tiny_cfg(tiny_scene, out, iters=2, march=MarchConfig(step=0.02, guide_step=0.01, max_samples=128,
+                                                             exit_sample=True)), progress=False)
+    assert load_run(out)[2].march.exit_sample is True
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    del ck["config"]["march"]["exit_sample"]
+    torch.save(ck, out / "checkpoint.pt")
+    assert load_run(out)[2].march.exit_sample is False
+    # a config file written by a user gets the current defaults, not the legacy ones
+    assert FitConfig.from_dict({"march": {"step": 0.02}}).march.exit_sample == MarchConfig().exit_sample
+
+
+def test_exit_sample_trains_the_pixels_without_depth(tiny_scene, tmp_path):
+    """Training frames whose upper half has no valid depth (a depth camera that misses it) and whose grid
+    is seeded from depth alone: without the exit sample those rays find few occupied cells and render
+    dark; with it the field's colour where they leave the box explains them, so the training frames'
+    invalid-depth pixels fit better, at the same seed and steps."""
+    import shutil
+
+    import cv2
+
+    scene = tmp_path / "scene"
+    shutil.copytree(tiny_scene, scene)
+    for p in sorted((scene / "frames").glob("*.depth.png")):  # 7-Scenes depth: uint16 mm, 0 = invalid
+        z = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        z[: z.shape[0] // 2] = 0
+        cv2.imwrite(str(p), z)
+    got = {}
+    for ex in (False, True):
+        out = tmp_path / f"ex{int(ex)}"
+        march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128, exit_sample=ex)
+        fit(tiny_cfg(scene, out, iters=120, march=march), progress=False)
+        model, grid, cfg, _ = load_run(out)
+        errs = []
+        for f in load_scene(scene, split="train").frames[:4]:
+            r = render_image(model, grid, cfg.march, f.K, f.c2w, *f.hw)
+            top = slice(0, f.hw[0] // 2)
+            errs.append(float(((np.clip(r["rgb"][top], 0, 1) - f.rgb[top] / 255.0) ** 2).mean()))
+        got[ex] = float(np.mean(errs))
+    assert got[True] < 0.2 * got[False], got  # measured: 0.0096 vs 0.222

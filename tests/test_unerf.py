@@ -131,3 +131,128 @@ def test_half_table_field_renders_its_table_rounded_to_float16():
     (half_out.color.sum() + half_out.depth.sum()).backward()
     assert half.table.grad.dtype == torch.float32 and half.table.grad.abs().sum() > 0
     assert torch.equal(half.table.grad, model.table.grad)
+
+
+def _append_one_sample(sig, rgb, sv, t, dl, info, s_new, c_new, v_new, t_new):
+    """Packed samples with one more sample at the end of every ray (the reference's input)."""
+    starts, counts = info[:, 0].long(), info[:, 1].long()
+    n_rays = info.shape[0]
+    new_counts = counts + 1
+    new_starts = torch.cumsum(new_counts, 0) - new_counts
+    ray_of = torch.repeat_interleave(torch.arange(n_rays), counts)
+    pos_old = new_starts[ray_of] + (torch.arange(sig.shape[0]) - starts[ray_of])
+    pos_new = new_starts + counts
+    n = int(new_counts.sum())
+
+    def put(old, new):
+        out = torch.zeros((n,) + old.shape[1:], dtype=old.dtype)
+        out[pos_old], out[pos_new] = old, new
+        return out
+
+    info2 = torch.stack([new_starts, new_counts], 1).to(info.dtype)
+    return (put(sig, s_new), put(rgb, c_new), put(sv, v_new), put(t, t_new),
+            put(dl, torch.ones_like(t_new)), info2)
+
+
+def test_exit_sample_is_the_compositor_with_an_opaque_sample_appended():
+    """append_exit_sample's closed form against kernels.composite_torch run on the samples plus one
+    opaque sample (sigma * delta = 1e3) per ray, in float64, on rays from empty to opaque."""
+    from fastunc.kernels import composite_torch
+    from fastunc.unerf import RayBundleOutput, append_exit_sample
+
+    g = torch.Generator().manual_seed(11)
+    n_rays = 300
+    counts = torch.randint(0, 12, (n_rays,), generator=g)
+    counts[:5] = 0  # empty rays: the exit sample is everything
+    info = torch.stack([torch.cumsum(counts, 0) - counts, counts], 1).int()
+    S = int(counts.sum())
+    # densities spread from none to opaque across rays (per-ray scale), sorted distances per ray
+    scale = 10.0 ** torch.empty(n_rays, dtype=torch.float64).uniform_(-2, 3, generator=g)
+    ray_of = torch.repeat_interleave(torch.arange(n_rays), counts)
+    sig = torch.rand(S, generator=g, dtype=torch.float64) * scale[ray_of]
+    rgb = torch.rand(S, 3, generator=g, dtype=torch.float64)
+    sv = torch.rand(S, generator=g, dtype=torch.float64) * 0.01
+    dl = torch.full((S,), 0.05, dtype=torch.float64)
+    t = torch.zeros(S, dtype=torch.float64)
+    for r in range(n_rays):  # increasing distances within each ray
+        s, c = int(info[r, 0]), int(info[r, 1])
+        t[s:s + c] = 0.1 + 0.05 * torch.arange(c, dtype=torch.float64)
+    t_e = 0.1 + 0.05 * counts.double() + torch.rand(n_rays, generator=g, dtype=torch.float64)
+    c_e = torch.rand(n_rays, 3, generator=g, dtype=torch.float64)
+    s_e = torch.rand(n_rays, generator=g, dtype=torch.float64) * 0.01
+    thresh = 0.0  # no early termination: the reference reaches every appended sample
+    c = composite_torch(sig, rgb, sv, t, dl, info, t_thresh=thresh)
+    base = RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion, c.depth_median, S)
+    ref = composite_torch(*_append_one_sample(sig, rgb, sv, t, dl, info, torch.full((n_rays,), 1e3, dtype=torch.float64),
+                                              c_e, s_e, t_e), t_thresh=thresh)
+    out = append_exit_sample(base, c_e, s_e, t_e)
+    O = base.opacity
+    assert (O < 1e-3).sum() >= 5 and (O > 0.999).sum() >= 20 and ((O > 0.2) & (O < 0.8)).sum() >= 20
+    for a, b in [(out.color, ref.color), (out.color_var, ref.color_var), (out.depth, ref.depth),
+                 (out.depth_var, ref.depth_var)]:
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(ref.opacity, torch.ones_like(ref.opacity))
+    assert torch.equal(out.opacity, O)  # the field's own opacity is kept (unobserved_variance reads it)
+    # the median: the appended sample's distance where it holds more than half the weight
+    low = O < 0.5
+    assert torch.equal(out.depth_median[low], t_e[low]) and torch.equal(out.depth_median[~low], base.depth_median[~low])
+    # masked rays are left as they are
+    mask = torch.arange(n_rays) % 2 == 0
+    part = append_exit_sample(base, c_e, s_e, t_e, mask)
+    assert torch.equal(part.color[~mask], base.color[~mask]) and torch.equal(part.depth[~mask], base.depth[~mask])
+    assert torch.allclose(part.color[mask], out.color[mask], rtol=1e-12)
+
+
+def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_exit():
+    """render_rays with MarchConfig.exit_sample: a ray through an empty grid takes the field's colour at
+    its box exit and the exit distance as depth; rays that meet an opaque field are nearly unchanged;
+    rays with a measured depth (guide_t > 0, training) get no exit sample; the loss reaches the field
+    through the exit sample."""
+    from fastunc.unerf import box_exit, sh_encode
+
+    model, grid, o, d, march = small_setup()
+    ex = MarchConfig(**{**march.__dict__, "exit_sample": True})
+    empty = OccupancyGrid(grid.aabb, 16)  # nothing occupied
+    with torch.no_grad():
+        plain = render_rays(model, empty, o, d, march)
+        out = render_rays(model, empty, o, d, ex)
+    assert torch.equal(plain.opacity, torch.zeros_like(plain.opacity)) and torch.equal(plain.color, torch.zeros_like(plain.color))
+    t_e = box_exit(o, d, grid.aabb)
+    x_e = o + (t_e - 1e-4)[:, None] * d
+    assert ((x_e >= grid.aabb[:3] - 1e-5) & (x_e <= grid.aabb[3:] + 1e-5)).all()
+    assert torch.allclose(x_e.abs().amax(1), torch.ones(len(o)), atol=1e-3)  # on a face of the [-1, 1]^3 box
+    with torch.no_grad():
+        _, c_e, _ = model(x_e, sh_encode(d, model.cfg.sh_degree))
+    assert torch.allclose(out.color, c_e, atol=1e-6)
+    assert torch.allclose(out.depth, t_e, atol=1e-6) and torch.allclose(out.depth_median, t_e)
+    assert (out.depth_var.abs() < 1e-6).all()
+    # through the (dense, fully occupied) field: the rays are nearly opaque, so little changes
+    with torch.no_grad():
+        a, b = render_rays(model, grid, o, d, march), render_rays(model, grid, o, d, ex)
+    opaque = a.opacity > 0.999
+    assert opaque.float().mean() > 0.5
+    assert torch.allclose(a.color[opaque], b.color[opaque], atol=2e-3)
+    # training rays with a measured depth end behind it and take no exit sample; those without do
+    guide = torch.where(torch.arange(len(o)) % 2 == 0, torch.full((len(o),), 0.8), torch.zeros(len(o)))
+    with torch.no_grad():
+        ga = render_rays(model, empty, o, d, march, guide_t=guide)
+        gb = render_rays(model, empty, o, d, ex, guide_t=guide)
+    has = guide > 0
+    assert torch.equal(ga.color[has], gb.color[has]) and torch.allclose(gb.color[~has], c_e[~has], atol=1e-6)
+    # the gradient reaches the field's colour head through the exit sample
+    model.zero_grad()
+    render_rays(model, empty, o, d, ex).color.sum().backward()
+    assert model.color_mlp[-1].weight.grad.abs().sum() > 0
+
+
+def test_box_exit_distance():
+    from fastunc.unerf import box_exit
+
+    aabb = torch.tensor([0.0, 0, 0, 2, 1, 1])
+    o = torch.tensor([[1.0, 0.5, 0.5], [1.0, 0.5, 0.5], [-1.0, 0.5, 0.5], [3.0, 0.5, 0.5], [0.5, 0.5, 0.5]])
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0, 0], [0, 0, -1.0], [1.0, 0, 0], [1.0, 0, 0],
+                                                    [1.0, 1.0, 0]]), dim=-1)
+    t = box_exit(o, d, aabb)
+    # +x from the centre: 1; -z: 0.5; from outside through the box: its far face (3); past it: 0;
+    # diagonal in x-y from (0.5, 0.5): leaves through y = 1 after 0.5 * sqrt(2)
+    assert torch.allclose(t, torch.tensor([1.0, 0.5, 3.0, 0.0, 0.5 * 2**0.5]), atol=1e-6)
