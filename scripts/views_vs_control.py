@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -186,6 +187,26 @@ def results_markdown(res: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def wait_for_control(run: Path, base_tc: dict, base: str, steps: int, lr: float, seed: int,
+                     poll_s: float = 30.0) -> None:
+    """Wait until another comparison has trained and localized the control arm ``run``; check that it is
+    the same finetuning (base, steps, lr, seed) as this run's control would be."""
+    report = run / "localize-confident" / "report.json"
+    said = False
+    while not (run / "done.json").is_file() or not report.is_file():
+        if not said:
+            _say(f"waiting for {run} (trained and localized by the --controls-from run)")
+            said = True
+        time.sleep(poll_s)
+    tc = load_checkpoint(str(run))[1]["train_config"]
+    want = {"init": str(base), "steps": steps, "lr": lr, "seed": seed, "extra": []}
+    got = {k: tc.get(k) for k in want}
+    if Path(str(got["init"])).resolve() == Path(base).resolve():
+        got["init"] = want["init"]
+    if got != want or tc.get("scene") != base_tc.get("scene"):
+        raise SystemExit(f"--controls-from: {run} is not this comparison's control ({got} vs {want})")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, help="base E-SCRNet run (trained on the real frames)")
@@ -214,6 +235,10 @@ def main(argv=None) -> int:
                     help="cut the queries into this many contiguous runs for the per-segment table (default 5: the "
                          "test blocks of a 500-query block split)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (default 0: FASTUNC_THREADS or the cores)")
+    ap.add_argument("--controls-from", metavar="OUT2",
+                    help="read the control arms from another comparison of the same base, steps and lr (OUT2/arms/"
+                         "control-sN, trained and localized by that run: waited for while it runs) instead of "
+                         "training them again; this run trains its views arms first")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.steps < 1 or args.k < 1 or args.segments < 1 or args.threads < 0 or not 0 <= args.seed_from < args.seeds:
         ap.error("--seeds, --steps, -k and --segments must be >= 1, --threads >= 0, 0 <= --seed-from < --seeds")
@@ -226,6 +251,8 @@ def main(argv=None) -> int:
     views = {"view_geometry": args.view_geometry or None, "max_color_var": args.max_color_var,
              "view_color_tol": args.view_color_tol,
              "real_fraction": None if args.real_fraction < 0 else args.real_fraction}
+    if args.controls_from and Path(args.controls_from).resolve() == Path(args.out).resolve():
+        ap.error("--controls-from must be another comparison's folder than --out")
     for flag, path in (("--base", Path(args.base)), ("--render", Path(args.render))):
         if not path.exists():
             ap.error(f"{flag} {path}: not found")
@@ -255,15 +282,20 @@ def main(argv=None) -> int:
                         "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves, frames = {}, {arm: [] for arm in ARMS}
+    order = ("views", "control") if args.controls_from else ARMS
     for seed in range(args.seeds):
-        tcs = {arm: arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection,
-                               out / "arms" / f"{arm}-s{seed}", args.threads, views)
-               for arm in ARMS}
+        arm_dir = {arm: (Path(args.controls_from) if arm == "control" and args.controls_from else out) / "arms"
+                   / f"{arm}-s{seed}" for arm in ARMS}
+        tcs = {arm: arm_config(args.base, base_tc, arm, seed, args.steps, args.lr, selection, arm_dir[arm],
+                               args.threads, views) for arm in order}
         if seed < args.seed_from and not all((Path(tc.out) / "done.json").is_file() for tc in tcs.values()):
             _say(f"seed {seed}: left out (below --seed-from {args.seed_from} and not complete)")
             continue
         for arm, tc in tcs.items():
-            train_once(tc, f"{arm}-s{seed}")
+            if arm == "control" and args.controls_from:
+                wait_for_control(Path(tc.out), base_tc, args.base, args.steps, args.lr, seed)
+            else:
+                train_once(tc, f"{arm}-s{seed}")
             results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
             frames[arm].append(read_json(Path(tc.out) / "localize-confident" / "report.json")["frames"])

@@ -115,3 +115,39 @@ def test_segments_show_where_an_arm_wins():
     assert vvc.segments({"control": ctrl, "views": views}, 10)[-1]["n"] == 1  # no more segments than queries
     with pytest.raises(ValueError, match="different queries"):
         vvc.segments({"control": ctrl, "views": [_frames([1, 1])]}, 2)
+
+
+def test_controls_from_another_comparison_are_waited_for_and_checked(tmp_path, monkeypatch):
+    # --controls-from: the control arm of another comparison is used once it is trained and localized, and
+    # only if it is the same finetuning of the same base; a different one stops the run, naming it
+    run = tmp_path / "other" / "arms" / "control-s1"
+    run.mkdir(parents=True)
+    base_tc = {"scene": "S"}
+    tc = {"scene": "S", "init": "runs/base", "steps": 1500, "lr": 1e-3, "seed": 1, "extra": []}
+    monkeypatch.setattr(vvc, "load_checkpoint", lambda r: ({}, {"train_config": dict(tc)}))
+    sleeps = []
+
+    def sleep(s):  # the other run finishes while this one waits
+        sleeps.append(s)
+        (run / "done.json").write_text("{}")
+        (run / "localize-confident").mkdir(exist_ok=True)
+        (run / "localize-confident" / "report.json").write_text("{}")
+
+    monkeypatch.setattr(vvc.time, "sleep", sleep)
+    vvc.wait_for_control(run, base_tc, "runs/base", 1500, 1e-3, 1)
+    assert len(sleeps) == 1  # waited once, then went on
+    vvc.wait_for_control(run, base_tc, "runs/base", 1500, 1e-3, 1)
+    assert len(sleeps) == 1  # complete: no wait
+    for bad in ({"steps": 1000}, {"seed": 2}, {"init": "runs/other-base"}, {"extra": ["sel.json"]}):
+        tc.update({"steps": 1500, "seed": 1, "init": "runs/base", "extra": [], **bad})
+        with pytest.raises(SystemExit, match="control-s1"):
+            vvc.wait_for_control(run, base_tc, "runs/base", 1500, 1e-3, 1)
+
+
+def test_controls_from_must_be_another_folder(tmp_path, capsys):
+    base, render = tmp_path / "base", tmp_path / "render"
+    base.mkdir(), render.mkdir()
+    with pytest.raises(SystemExit):
+        vvc.main(["--base", str(base), "--render", str(render), "--out", str(tmp_path / "o"),
+                  "--controls-from", str(tmp_path / "o")])
+    assert "--controls-from" in capsys.readouterr().err
