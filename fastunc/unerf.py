@@ -81,7 +81,7 @@ class MarchConfig:
     guide_std: float = 0.015  # std of the measured depth (m)
     guide_step: float = 0.01  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
-    exit_sample: bool = False  # end unstopped rays on an opaque sample where they leave the box (render_rays)
+    exit_sample: bool = True  # end unstopped rays on an opaque sample where they leave the box (render_rays)
 
 
 class _TruncExp(torch.autograd.Function):
@@ -265,7 +265,7 @@ def render_rays(
     if march.exit_sample:
         # rays with a measured depth end behind it (see far above): they take no exit sample
         out = with_exit_sample(out, model, grid.aabb, origins, dirs, ray_sh, march.far,
-                               None if guide_t is None else guide_t <= 0, backend)
+                               None if guide_t is None else guide_t <= 0, backend, march.t_thresh)
     return out
 
 
@@ -281,7 +281,7 @@ def box_exit(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor) -> t
 
 def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, origins: torch.Tensor,
                      dirs: torch.Tensor, ray_sh: torch.Tensor, far: float, mask: torch.Tensor | None = None,
-                     backend: str = "taichi") -> RayBundleOutput:
+                     backend: str = "taichi", t_thresh: float = 0.0) -> RayBundleOutput:
     """Composite one opaque sample behind each ray's last one: where the ray leaves the scene box.
 
     Unexplained mass ``1 - O`` (a ray through cells no depth ever marked: a surface only the colour
@@ -290,12 +290,23 @@ def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, o
     ``x_e = o + t_e d`` (``t_e`` = :func:`box_exit`, at most ``far``) takes that mass with the field's
     own colour ``c_e`` and variance ``s_e`` there (its density is ignored: alpha = 1), trained by the
     training rays that reach the box. ``mask`` [R] bool: the rays that get one (None: all).
+    Only rays with transmittance ``1 - O > t_thresh`` left take one (the field is evaluated at their exit
+    points alone: on a scene the rays cross to an opaque surface, almost none; the others' share would be
+    at most ``t_thresh``, the compositor's own early-termination threshold).
     The compositing is :func:`append_exit_sample`.
     """
     t_e = box_exit(origins, dirs, aabb).clamp(max=far)
-    x_e = origins + (t_e - 1e-4).clamp(min=0.0)[:, None] * dirs  # just inside the box
-    _, c_e, s_e = model(x_e, ray_sh, backend=backend)
-    return append_exit_sample(out, c_e, s_e, t_e, mask)
+    need = (1.0 - out.opacity.detach()) > t_thresh
+    if mask is not None:
+        need &= mask
+    idx = need.nonzero().squeeze(1)
+    c_e = out.color.new_zeros(out.color.shape)
+    s_e = out.color_var.new_zeros(out.color_var.shape)
+    if idx.numel():
+        x_e = origins[idx] + (t_e[idx] - 1e-4).clamp(min=0.0)[:, None] * dirs[idx]  # just inside the box
+        _, c, sv = model(x_e, ray_sh[idx], backend=backend)
+        c_e, s_e = c_e.index_copy(0, idx, c.to(c_e.dtype)), s_e.index_copy(0, idx, sv.to(s_e.dtype))
+    return append_exit_sample(out, c_e, s_e, t_e, need)
 
 
 def append_exit_sample(out: RayBundleOutput, c_e: torch.Tensor, s_e: torch.Tensor, t_e: torch.Tensor,
@@ -306,7 +317,7 @@ def append_exit_sample(out: RayBundleOutput, c_e: torch.Tensor, s_e: torch.Tenso
     With ``T = 1 - O`` (0 where not ``mask``)::
 
         C' = C + T c_e      V_c' = V_c + T^2 s_e      z' = z + T t_e
-        V_z' = sum w (t - z')^2 + T (t_e - z')^2      (from V_z: sum w t^2 = V_z + z^2 (2 - O))
+        V_z' = sum w (t - z')^2 + T (t_e - z')^2 = V_z + T (O t_e^2 - 2 z t_e + z^2)
 
     i.e. :mod:`fastunc.kernels.composite`'s formulas over the samples plus this one (tests/test_unerf.py).
     The median depth becomes ``t_e`` where ``O < 1/2`` (the appended sample holds the median); elsewhere
@@ -321,8 +332,10 @@ def append_exit_sample(out: RayBundleOutput, c_e: torch.Tensor, s_e: torch.Tenso
     if mask is not None:
         T = torch.where(mask, T, torch.zeros_like(T))
     z2 = z + T * t_e
-    sum_wt2 = out.depth_var + z * z * (2.0 - O)
-    var_z = (sum_wt2 - 2.0 * z2 * z + z2 * z2 * O + T * (t_e - z2) ** 2).clamp(min=0.0)
+    # sum w (t - z')^2 + T (t_e - z')^2 expanded around V_z = sum w (t - z)^2 (sum w t = z, sum w = O = 1 - T):
+    # V_z + T (O t_e^2 - 2 z t_e + z^2) -- exactly V_z where T = 0 (recomputing it from sum w t^2 would
+    # cancel ~z^2 against z^2 in float32 and lose V_z's small values on sharp surfaces)
+    var_z = (out.depth_var + T * (O * t_e * t_e - 2.0 * z * t_e + z * z)).clamp(min=0.0)
     med = torch.where((O < 0.5) & (T > 0), t_e.to(out.depth_median.dtype), out.depth_median)
     return RayBundleOutput(out.color + T[:, None] * c_e, out.color_var + T * T * s_e, z2, var_z, O,
                            out.distortion, med.detach(), out.n_samples, out.extras)

@@ -1,14 +1,16 @@
 #!/usr/bin/env python
 """Render benchmark: U-NeRF inference rays/s (no backward) and candidate views per minute.
 
-    python scripts/bench_render.py --run RUN [--views 6] [--width W --height H] [--step S] [--json PATH]
+    python scripts/bench_render.py --run RUN [--views 6] [--width W --height H] [--step S]
+                                   [--exit-sample on|off] [--json PATH]
 
 Renders ``--views`` candidate views (``fastunc.candidates.make_candidates``, seed 0) of a fit run at
 its training resolution (or ``--width/--height``, same field of view) with ``render_image`` — the
 exact path of ``fastunc render`` — after one warm-up view (kernel compilation), and reports
 rays/s = pixels / seconds and views/minute.  Then one view is rendered again phase by phase
 (the same calls ``render_rays`` makes) to show where the time goes: march, density pre-pass,
-transmittance cut-off + truncation, hash encoding, MLPs, compositing.  Without ``--run`` a tiny
+transmittance cut-off + truncation, hash encoding, MLPs, compositing, the exit sample (when the
+run's ``MarchConfig.exit_sample`` is on, or ``--exit-sample on``).  Without ``--run`` a tiny
 demo-scene fit is trained first (minutes on two cores); the redkitchen numbers in
 docs/BENCHMARKS.md come from ``fastunc fit ../shared/data/7scenes-redkitchen --every 4 --downscale 2``.
 Prints a table and writes JSON (``--json``, default ``bench_render.json`` in the current folder).
@@ -33,7 +35,7 @@ from fastunc.fit import FitConfig, fit, load_run
 from fastunc.kernels import composite, march_rays, transmittance_cutoff, truncate_samples
 from fastunc.kernels.runtime import init_taichi
 from fastunc.scene import load_scene
-from fastunc.unerf import camera_rays, render_image, sh_encode
+from fastunc.unerf import RayBundleOutput, camera_rays, render_image, sh_encode, with_exit_sample
 
 
 def tiny_demo_run(root: Path) -> Path:
@@ -51,7 +53,8 @@ def profile_view(model, grid, march, K, c2w, H, W, chunk: int, backend: str) -> 
     c2w = torch.as_tensor(c2w, dtype=torch.float32)
     v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     u, v = u.reshape(-1), v.reshape(-1)
-    t = dict.fromkeys(("rays", "march", "density_prepass", "cutoff_truncate", "encode", "mlp", "composite"), 0.0)
+    t = dict.fromkeys(("rays", "march", "density_prepass", "cutoff_truncate", "encode", "mlp", "composite",
+                       "exit_sample"), 0.0)
     n_marched = n_kept = 0
 
     def tic(name, t0):
@@ -84,9 +87,15 @@ def profile_view(model, grid, march, K, c2w, H, W, chunk: int, backend: str) -> 
             rgb = torch.sigmoid(c[:, :3])
             svar = torch.nn.functional.softplus(c[:, 3]) + model.cfg.svar_floor
             t0 = tic("mlp", t0)
-            composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), smp.t, smp.deltas, smp.packed_info,
-                      t_thresh=march.t_thresh, backend=backend)
-            tic("composite", t0)
+            c = composite(sigma.contiguous(), rgb.contiguous(), svar.contiguous(), smp.t, smp.deltas,
+                          smp.packed_info, t_thresh=march.t_thresh, backend=backend)
+            t0 = tic("composite", t0)
+            if march.exit_sample:
+                out = RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion,
+                                      c.depth_median, smp.n_samples)
+                with_exit_sample(out, model, grid.aabb, o, d, sh_encode(d, model.cfg.sh_degree), march.far,
+                                 backend=backend, t_thresh=march.t_thresh)
+                tic("exit_sample", t0)
     return {"seconds": t, "samples_marched_per_ray": n_marched / (H * W), "samples_kept_per_ray": n_kept / (H * W)}
 
 
@@ -97,6 +106,8 @@ def main() -> int:
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
     ap.add_argument("--step", type=float, help="override the march step (m) for rendering")
+    ap.add_argument("--exit-sample", choices=("on", "off"),
+                    help="override the run's MarchConfig.exit_sample for rendering")
     ap.add_argument("--chunk", type=int, default=1 << 15)
     ap.add_argument("--json", default="bench_render.json")
     args = ap.parse_args()
@@ -108,6 +119,8 @@ def main() -> int:
         run = tiny_demo_run(Path(tmp.name))
     model, grid, cfg, ck = load_run(run)
     march = dataclasses.replace(cfg.march, step=args.step) if args.step else cfg.march
+    if args.exit_sample:
+        march = dataclasses.replace(march, exit_sample=args.exit_sample == "on")
     H0, W0 = ck["image_hw"]
     K = np.asarray(ck["K"], dtype=np.float64)
     H, W = (args.height, args.width) if args.width else (H0, W0)
@@ -142,7 +155,8 @@ def main() -> int:
     Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     total = sum(prof["seconds"].values())
     print(f"render benchmark: {Path(cfg.scene).name} run at iteration {res['iteration']}, {W}x{H}, "
-          f"{machine_info()['threads']} threads, march step {march.step} m")
+          f"{machine_info()['threads']} threads, march step {march.step} m, exit sample "
+          f"{'on' if march.exit_sample else 'off'}")
     print(f"  {'views':>6} {'s/view':>8} {'rays/s':>10} {'views/min':>10}")
     print(f"  {args.views:>6} {sec / args.views:>8.2f} {rays_s:>10.0f} {res['views_per_minute']:>10.1f}")
     print(f"  CPU time {cpu:.1f} s: {rays_cpu_s:.0f} rays per CPU-second, ~{rays_cpu_s * threads:.0f} rays/s "

@@ -38,10 +38,14 @@ def frame_psnr(run, scene):
 
 
 def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
+    # without the exit sample: an untrained field then renders black (10 dB here), while with it the field's
+    # initial grey on the box faces already scores 18.7 dB, so "before" would not measure an untrained fit
+    # (after 120 steps both reach 19.07 dB; test_exit_sample_trains_the_pixels_without_depth fits with it)
     out = tmp_path / "run"
-    fit(tiny_cfg(tiny_scene, out, iters=1), progress=False)
+    march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128, exit_sample=False)
+    fit(tiny_cfg(tiny_scene, out, iters=1, march=march), progress=False)
     before = frame_psnr(out, tiny_scene)
-    summary = fit(tiny_cfg(tiny_scene, out, iters=120), progress=False)
+    summary = fit(tiny_cfg(tiny_scene, out, iters=120, march=march), progress=False)
     after = frame_psnr(out, tiny_scene)
     assert after > before + 6.0, (before, after)
     for name in ("config.json", "checkpoint.pt", "metrics.json", "preview/final.png"):

@@ -55,8 +55,11 @@ def test_inference_fast_path_equals_the_differentiable_path():
 
 def test_unobserved_mass_is_flagged_as_uncertain():
     """A view half of whose pixels leave the occupied space: those get V_c = (1-O)^2/3 and
-    V_z = (1-O)^2 D^2/3 (z-depth: times dz^2); with unobserved=False the bare composited values."""
+    V_z = (1-O)^2 D^2/3 (z-depth: times dz^2); with unobserved=False the bare composited values.
+    Checked on the bare compositor (no exit sample), where an empty pixel's values are known exactly;
+    with the exit sample the field's opacity, and so the flag, is the same."""
     model, grid, _, _, march = small_setup()
+    march = MarchConfig(**{**march.__dict__, "exit_sample": False})
     grid.occupied.view(16, 16, 16)[:, :8] = 0  # empty half-space y < 0 (flat index x + y r + z r^2: view is [z, y, x])
     K = torch.tensor([[20.0, 0, 16], [0, 20.0, 12], [0, 0, 1]])
     c2w = torch.eye(4)
@@ -76,6 +79,13 @@ def test_unobserved_mass_is_flagged_as_uncertain():
     assert empty.any()
     assert torch.allclose(torch.from_numpy(full["color_var"])[empty], torch.tensor(1.0 / 3.0))
     assert (full["color_var"] >= bare["color_var"]).all() and (full["depth_var"] >= bare["depth_var"]).all()
+    # the exit sample colours those pixels but keeps the field's opacity: the same flag on top
+    ex = MarchConfig(**{**march.__dict__, "exit_sample": True})
+    bare_ex = render_image(model, grid, ex, K, c2w, 24, 32, unobserved=False)
+    full_ex = render_image(model, grid, ex, K, c2w, 24, 32)
+    assert torch.allclose(torch.from_numpy(bare_ex["opacity"]), O)
+    assert torch.allclose(torch.from_numpy(full_ex["color_var"] - bare_ex["color_var"]), ec, atol=1e-6)
+    assert (full_ex["color_var"][empty.numpy()] >= 1.0 / 3.0).all()
 
 
 def test_ray_gradients_match_the_torch_twin_and_finite_differences():
@@ -200,6 +210,13 @@ def test_exit_sample_is_the_compositor_with_an_opaque_sample_appended():
     mask = torch.arange(n_rays) % 2 == 0
     part = append_exit_sample(base, c_e, s_e, t_e, mask)
     assert torch.equal(part.color[~mask], base.color[~mask]) and torch.equal(part.depth[~mask], base.depth[~mask])
+    assert torch.equal(part.depth_var[~mask], base.depth_var[~mask])
+    # float32, a sharp surface far away: rays without an exit sample keep their small depth variance exactly
+    # (recomputing it from sum w t^2 = V_z + z^2 (2 - O) cancels ~z^2 and loses it)
+    sharp = RayBundleOutput(torch.full((4, 3), 0.5), torch.full((4,), 1e-3), torch.full((4,), 3.0),
+                            torch.tensor([1e-7, 1e-6, 1e-5, 1e-4]), torch.ones(4), torch.zeros(4), torch.full((4,), 3.0), 0)
+    kept = append_exit_sample(sharp, torch.rand(4, 3), torch.rand(4), torch.full((4,), 4.0))
+    assert torch.equal(kept.depth_var, sharp.depth_var) and torch.equal(kept.depth, sharp.depth)
     assert torch.allclose(part.color[mask], out.color[mask], rtol=1e-12)
 
 
@@ -211,6 +228,7 @@ def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_
     from fastunc.unerf import box_exit, sh_encode
 
     model, grid, o, d, march = small_setup()
+    march = MarchConfig(**{**march.__dict__, "exit_sample": False})
     ex = MarchConfig(**{**march.__dict__, "exit_sample": True})
     empty = OccupancyGrid(grid.aabb, 16)  # nothing occupied
     with torch.no_grad():
@@ -232,6 +250,20 @@ def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_
     opaque = a.opacity > 0.999
     assert opaque.float().mean() > 0.5
     assert torch.allclose(a.color[opaque], b.color[opaque], atol=2e-3)
+    # the field is evaluated only at the exits of rays with transmittance > t_thresh left; those rays get
+    # exactly the closed form with the field at their exit, the others stay as they were
+    from fastunc.unerf import append_exit_sample
+
+    left = (1.0 - a.opacity) > march.t_thresh
+    assert left.any() and (~left).any()
+    with torch.no_grad():
+        t_d = box_exit(o, d, grid.aabb)
+        _, c_d, s_d = model(o + (t_d - 1e-4)[:, None] * d, sh_encode(d, model.cfg.sh_degree))
+    ref = append_exit_sample(a, c_d, s_d, t_d)
+    assert torch.equal(b.color[~left], a.color[~left]) and torch.equal(b.depth[~left], a.depth[~left])
+    for u, v in [(b.color, ref.color), (b.color_var, ref.color_var), (b.depth, ref.depth),
+                 (b.depth_var, ref.depth_var)]:
+        assert torch.allclose(u[left], v[left], atol=1e-6)
     # training rays with a measured depth end behind it and take no exit sample; those without do
     guide = torch.where(torch.arange(len(o)) % 2 == 0, torch.full((len(o),), 0.8), torch.zeros(len(o)))
     with torch.no_grad():
