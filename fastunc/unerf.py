@@ -265,7 +265,7 @@ def render_rays(
     if march.exit_sample:
         # rays with a measured depth end behind it (see far above): they take no exit sample
         out = with_exit_sample(out, model, grid.aabb, origins, dirs, ray_sh, march.far,
-                               None if guide_t is None else guide_t <= 0, backend, march.t_thresh)
+                               None if guide_t is None else guide_t <= 0, backend)
     return out
 
 
@@ -281,7 +281,7 @@ def box_exit(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor) -> t
 
 def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, origins: torch.Tensor,
                      dirs: torch.Tensor, ray_sh: torch.Tensor, far: float, mask: torch.Tensor | None = None,
-                     backend: str = "taichi", t_thresh: float = 0.0) -> RayBundleOutput:
+                     backend: str = "taichi") -> RayBundleOutput:
     """Composite one opaque sample behind each ray's last one: where the ray leaves the scene box.
 
     Unexplained mass ``1 - O`` (a ray through cells no depth ever marked: a surface only the colour
@@ -289,24 +289,26 @@ def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, o
     depth 0. Indoors the box is fitted to the depth, so its faces lie near the walls; the exit point
     ``x_e = o + t_e d`` (``t_e`` = :func:`box_exit`, at most ``far``) takes that mass with the field's
     own colour ``c_e`` and variance ``s_e`` there (its density is ignored: alpha = 1), trained by the
-    training rays that reach the box. ``mask`` [R] bool: the rays that get one (None: all).
-    Only rays with transmittance ``1 - O > t_thresh`` left take one (the field is evaluated at their exit
-    points alone: on a scene the rays cross to an opaque surface, almost none; the others' share would be
-    at most ``t_thresh``, the compositor's own early-termination threshold).
+    training rays that reach the box. ``mask`` [R] bool: the rays that get one (None: all); the field is
+    evaluated at those rays' exits only (in training, the rays without measured depth). Not thresholded on
+    the rays' transmittance: a cut at the compositor's ``t_thresh`` saves most evaluations when rendering
+    but makes the ray gradients jump where ``1 - O`` crosses it (the taichi and torch backends then
+    disagree by ~1e-3 on the camera gradients; tests/test_unerf.py).
     The compositing is :func:`append_exit_sample`.
     """
     t_e = box_exit(origins, dirs, aabb).clamp(max=far)
-    need = (1.0 - out.opacity.detach()) > t_thresh
-    if mask is not None:
-        need &= mask
-    idx = need.nonzero().squeeze(1)
+    if mask is None:
+        x_e = origins + (t_e - 1e-4).clamp(min=0.0)[:, None] * dirs  # just inside the box
+        _, c_e, s_e = model(x_e, ray_sh, backend=backend)
+        return append_exit_sample(out, c_e, s_e, t_e)
+    idx = mask.nonzero().squeeze(1)
     c_e = out.color.new_zeros(out.color.shape)
     s_e = out.color_var.new_zeros(out.color_var.shape)
     if idx.numel():
-        x_e = origins[idx] + (t_e[idx] - 1e-4).clamp(min=0.0)[:, None] * dirs[idx]  # just inside the box
+        x_e = origins[idx] + (t_e[idx] - 1e-4).clamp(min=0.0)[:, None] * dirs[idx]
         _, c, sv = model(x_e, ray_sh[idx], backend=backend)
         c_e, s_e = c_e.index_copy(0, idx, c.to(c_e.dtype)), s_e.index_copy(0, idx, sv.to(s_e.dtype))
-    return append_exit_sample(out, c_e, s_e, t_e, need)
+    return append_exit_sample(out, c_e, s_e, t_e, mask)
 
 
 def append_exit_sample(out: RayBundleOutput, c_e: torch.Tensor, s_e: torch.Tensor, t_e: torch.Tensor,

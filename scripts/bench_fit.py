@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from fastunc.bench import parse_overrides
+from fastunc.bench import machine_info, parse_overrides
 
 TARGETS = {
     "demo": {"psnr": 30.0, "depth_mae_m": 0.01, "train_seconds": 180.0},
@@ -102,7 +102,8 @@ def main(argv=None) -> int:
                                               "preview_every": 0}, a))
         if rows[0]["name"] == "default":
             rows[-1]["speedup_taichi_vs_torch_per_step"] = rows[-1]["seconds_per_step"] / rows[0]["seconds_per_step"]
-    out = {"scene": args.scene or "demo", "kind": kind, "targets": TARGETS[kind], "rows": rows}
+    out = {"scene": args.scene or "demo", "kind": kind, "targets": TARGETS[kind], "machine": machine_info(),
+           "rows": rows}
     hdr = "| row | iters | train s | s/step | train PSNR | PSNR (neutral · affine fit) | depth MAE cm | AUSE c (rand) | AUSE z (rand) | peak GB |"
     print(hdr)
     print("|---" * (hdr.count("|") - 1) + "|")

@@ -94,7 +94,7 @@ def profile_view(model, grid, march, K, c2w, H, W, chunk: int, backend: str) -> 
                 out = RayBundleOutput(c.color, c.color_var, c.depth, c.depth_var, c.opacity, c.distortion,
                                       c.depth_median, smp.n_samples)
                 with_exit_sample(out, model, grid.aabb, o, d, sh_encode(d, model.cfg.sh_degree), march.far,
-                                 backend=backend, t_thresh=march.t_thresh)
+                                 backend=backend)
                 tic("exit_sample", t0)
     return {"seconds": t, "samples_marched_per_ray": n_marched / (H * W), "samples_kept_per_ray": n_kept / (H * W)}
 

@@ -250,20 +250,16 @@ def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_
     opaque = a.opacity > 0.999
     assert opaque.float().mean() > 0.5
     assert torch.allclose(a.color[opaque], b.color[opaque], atol=2e-3)
-    # the field is evaluated only at the exits of rays with transmittance > t_thresh left; those rays get
-    # exactly the closed form with the field at their exit, the others stay as they were
+    # every ray gets exactly the closed form with the field at its exit (opaque ones a negligible share)
     from fastunc.unerf import append_exit_sample
 
-    left = (1.0 - a.opacity) > march.t_thresh
-    assert left.any() and (~left).any()
     with torch.no_grad():
         t_d = box_exit(o, d, grid.aabb)
         _, c_d, s_d = model(o + (t_d - 1e-4)[:, None] * d, sh_encode(d, model.cfg.sh_degree))
     ref = append_exit_sample(a, c_d, s_d, t_d)
-    assert torch.equal(b.color[~left], a.color[~left]) and torch.equal(b.depth[~left], a.depth[~left])
     for u, v in [(b.color, ref.color), (b.color_var, ref.color_var), (b.depth, ref.depth),
                  (b.depth_var, ref.depth_var)]:
-        assert torch.allclose(u[left], v[left], atol=1e-6)
+        assert torch.allclose(u, v, atol=1e-6)
     # training rays with a measured depth end behind it and take no exit sample; those without do
     guide = torch.where(torch.arange(len(o)) % 2 == 0, torch.full((len(o),), 0.8), torch.zeros(len(o)))
     with torch.no_grad():
