@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from .kernels import (HashGridConfig, OccupancyGrid, composite, hash_encode, march_rays, transmittance_cutoff,
                       truncate_samples)
+from .kernels.march import safe_reciprocal
 
 log = logging.getLogger(__name__)
 
@@ -272,10 +273,8 @@ def render_rays(
 def box_exit(origins: torch.Tensor, dirs: torch.Tensor, aabb: torch.Tensor) -> torch.Tensor:
     """[R] distance along unit rays ``origins`` [R, 3] + t ``dirs`` [R, 3] to where they leave the box
     ``aabb`` [6] (0 for a ray that starts outside and misses it, or is already past it)."""
-    lo, hi = aabb[:3], aabb[3:]
-    d = dirs.detach()
-    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
-    t_exit = torch.maximum((lo - origins.detach()) * inv, (hi - origins.detach()) * inv).amin(1)
+    o, inv = origins.detach(), safe_reciprocal(dirs.detach())
+    t_exit = torch.maximum((aabb[:3] - o) * inv, (aabb[3:] - o) * inv).amin(1)
     return t_exit.clamp(min=0.0)
 
 
@@ -297,17 +296,15 @@ def with_exit_sample(out: RayBundleOutput, model: "UNeRF", aabb: torch.Tensor, o
     The compositing is :func:`append_exit_sample`.
     """
     t_e = box_exit(origins, dirs, aabb).clamp(max=far)
-    if mask is None:
-        x_e = origins + (t_e - 1e-4).clamp(min=0.0)[:, None] * dirs  # just inside the box
-        _, c_e, s_e = model(x_e, ray_sh, backend=backend)
-        return append_exit_sample(out, c_e, s_e, t_e)
-    idx = mask.nonzero().squeeze(1)
-    c_e = out.color.new_zeros(out.color.shape)
-    s_e = out.color_var.new_zeros(out.color_var.shape)
-    if idx.numel():
-        x_e = origins[idx] + (t_e[idx] - 1e-4).clamp(min=0.0)[:, None] * dirs[idx]
-        _, c, sv = model(x_e, ray_sh[idx], backend=backend)
-        c_e, s_e = c_e.index_copy(0, idx, c.to(c_e.dtype)), s_e.index_copy(0, idx, sv.to(s_e.dtype))
+    idx = slice(None) if mask is None else mask.nonzero().squeeze(1)
+    x_e = origins[idx] + (t_e[idx] - 1e-4).clamp(min=0.0)[:, None] * dirs[idx]  # just inside the box
+    if x_e.shape[0]:
+        _, c_e, s_e = model(x_e, ray_sh[idx], backend=backend)
+    else:  # no ray takes one (e.g. a training batch where every ray has depth)
+        c_e, s_e = x_e, x_e[:, 0]
+    if mask is not None:  # back to [R] rows, zero where no sample is appended
+        c_e = out.color.new_zeros(out.color.shape).index_copy(0, idx, c_e.to(out.color.dtype))
+        s_e = out.color_var.new_zeros(out.color_var.shape).index_copy(0, idx, s_e.to(out.color_var.dtype))
     return append_exit_sample(out, c_e, s_e, t_e, mask)
 
 

@@ -348,6 +348,15 @@ def _kernels():
     return count, write
 
 
+def safe_reciprocal(dirs: torch.Tensor) -> torch.Tensor:
+    """``1 / dirs`` with components under 1e-9 in magnitude taken as ±1e-9 (their sign kept): the
+    slab test's inverse direction for rays parallel to a box face."""
+    d = dirs.clone()
+    tiny = d.abs() < 1e-9
+    d[tiny] = torch.where(d[tiny] >= 0, torch.tensor(1e-9), torch.tensor(-1e-9))
+    return 1.0 / d
+
+
 def march_rays_torch(
     origins: torch.Tensor,  # [R, 3]
     dirs: torch.Tensor,  # [R, 3]
@@ -373,10 +382,7 @@ def march_rays_torch(
     res = grid.resolution
     cell = (hi - lo) / res
     occ = grid.occupied.to(dev)
-    d = dirs.clone()
-    tiny = d.abs() < 1e-9
-    d[tiny] = torch.where(d[tiny] >= 0, torch.tensor(1e-9), torch.tensor(-1e-9))
-    inv = 1.0 / d
+    inv = safe_reciprocal(dirs)
     ta = (lo - origins) * inv
     tb = (hi - origins) * inv
     t0 = torch.maximum(near_t, torch.minimum(ta, tb).max(1).values)

@@ -20,10 +20,14 @@ def tiny_scene(tmp_path_factory):
                            supersample=1)
 
 
+def tiny_march(**kw):
+    return MarchConfig(step=0.02, guide_step=0.01, max_samples=128, **kw)
+
+
 def tiny_cfg(scene, out, **kw):
     field = FieldConfig(n_levels=8, log2_table_size=14, base_resolution=8, finest_resolution=128, hidden=32,
                         color_hidden=32)
-    march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128)
+    march = tiny_march()
     base = dict(scene=str(scene), out=str(out), iters=60, batch_rays=1024, grid_resolution=48, grid_warmup=30,
                 grid_update_every=20, ckpt_every=20, log_every=10, field=field, march=march)
     base.update(kw)
@@ -42,7 +46,7 @@ def test_tiny_fit_learns_and_writes_a_run_folder(tiny_scene, tmp_path):
     # initial grey on the box faces already scores 18.7 dB, so "before" would not measure an untrained fit
     # (after 120 steps both reach 19.07 dB; test_exit_sample_trains_the_pixels_without_depth fits with it)
     out = tmp_path / "run"
-    march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128, exit_sample=False)
+    march = tiny_march(exit_sample=False)
     fit(tiny_cfg(tiny_scene, out, iters=1, march=march), progress=False)
     before = frame_psnr(out, tiny_scene)
     summary = fit(tiny_cfg(tiny_scene, out, iters=120, march=march), progress=False)
@@ -431,8 +435,7 @@ def test_a_checkpoint_from_before_the_exit_sample_renders_as_it_was_trained(tiny
     # MarchConfig.exit_sample changes what a field renders: a run saved before the option existed (its
     # config has no such key) loads with it off, whatever the current default; a run that has it keeps it
     out = tmp_path / "run"
-    fit(tiny_cfg(tiny_scene, out, iters=2, march=MarchConfig(step=0.02, guide_step=0.01, max_samples=128,
-                                                             exit_sample=True)), progress=False)
+    fit(tiny_cfg(tiny_scene, out, iters=2, march=tiny_march(exit_sample=True)), progress=False)
     assert load_run(out)[2].march.exit_sample is True
     ck = torch.load(out / "checkpoint.pt", weights_only=False)
     del ck["config"]["march"]["exit_sample"]
@@ -460,8 +463,7 @@ def test_exit_sample_trains_the_pixels_without_depth(tiny_scene, tmp_path):
     got = {}
     for ex in (False, True):
         out = tmp_path / f"ex{int(ex)}"
-        march = MarchConfig(step=0.02, guide_step=0.01, max_samples=128, exit_sample=ex)
-        fit(tiny_cfg(scene, out, iters=120, march=march), progress=False)
+        fit(tiny_cfg(scene, out, iters=120, march=tiny_march(exit_sample=ex)), progress=False)
         model, grid, cfg, _ = load_run(out)
         errs = []
         for f in load_scene(scene, split="train").frames[:4]:

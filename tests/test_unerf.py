@@ -1,5 +1,7 @@
 """U-NeRF field and ray rendering: SH basis, pruning equivalence, inference fast path."""
 
+import dataclasses
+
 import torch
 
 from fastunc.kernels import OccupancyGrid
@@ -59,7 +61,7 @@ def test_unobserved_mass_is_flagged_as_uncertain():
     Checked on the bare compositor (no exit sample), where an empty pixel's values are known exactly;
     with the exit sample the field's opacity, and so the flag, is the same."""
     model, grid, _, _, march = small_setup()
-    march = MarchConfig(**{**march.__dict__, "exit_sample": False})
+    march = dataclasses.replace(march, exit_sample=False)
     grid.occupied.view(16, 16, 16)[:, :8] = 0  # empty half-space y < 0 (flat index x + y r + z r^2: view is [z, y, x])
     K = torch.tensor([[20.0, 0, 16], [0, 20.0, 12], [0, 0, 1]])
     c2w = torch.eye(4)
@@ -80,7 +82,7 @@ def test_unobserved_mass_is_flagged_as_uncertain():
     assert torch.allclose(torch.from_numpy(full["color_var"])[empty], torch.tensor(1.0 / 3.0))
     assert (full["color_var"] >= bare["color_var"]).all() and (full["depth_var"] >= bare["depth_var"]).all()
     # the exit sample colours those pixels but keeps the field's opacity: the same flag on top
-    ex = MarchConfig(**{**march.__dict__, "exit_sample": True})
+    ex = dataclasses.replace(march, exit_sample=True)
     bare_ex = render_image(model, grid, ex, K, c2w, 24, 32, unobserved=False)
     full_ex = render_image(model, grid, ex, K, c2w, 24, 32)
     assert torch.allclose(torch.from_numpy(bare_ex["opacity"]), O)
@@ -211,13 +213,13 @@ def test_exit_sample_is_the_compositor_with_an_opaque_sample_appended():
     part = append_exit_sample(base, c_e, s_e, t_e, mask)
     assert torch.equal(part.color[~mask], base.color[~mask]) and torch.equal(part.depth[~mask], base.depth[~mask])
     assert torch.equal(part.depth_var[~mask], base.depth_var[~mask])
+    assert torch.allclose(part.color[mask], out.color[mask], rtol=1e-12)
     # float32, a sharp surface far away: rays without an exit sample keep their small depth variance exactly
     # (recomputing it from sum w t^2 = V_z + z^2 (2 - O) cancels ~z^2 and loses it)
     sharp = RayBundleOutput(torch.full((4, 3), 0.5), torch.full((4,), 1e-3), torch.full((4,), 3.0),
                             torch.tensor([1e-7, 1e-6, 1e-5, 1e-4]), torch.ones(4), torch.zeros(4), torch.full((4,), 3.0), 0)
     kept = append_exit_sample(sharp, torch.rand(4, 3), torch.rand(4), torch.full((4,), 4.0))
     assert torch.equal(kept.depth_var, sharp.depth_var) and torch.equal(kept.depth, sharp.depth)
-    assert torch.allclose(part.color[mask], out.color[mask], rtol=1e-12)
 
 
 def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_exit():
@@ -228,8 +230,8 @@ def test_exit_sample_colours_rays_through_empty_space_with_the_field_at_the_box_
     from fastunc.unerf import box_exit, sh_encode
 
     model, grid, o, d, march = small_setup()
-    march = MarchConfig(**{**march.__dict__, "exit_sample": False})
-    ex = MarchConfig(**{**march.__dict__, "exit_sample": True})
+    march = dataclasses.replace(march, exit_sample=False)
+    ex = dataclasses.replace(march, exit_sample=True)
     empty = OccupancyGrid(grid.aabb, 16)  # nothing occupied
     with torch.no_grad():
         plain = render_rays(model, empty, o, d, march)
