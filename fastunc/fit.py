@@ -7,6 +7,8 @@ Loss per ray (rays drawn uniformly over all pixels of all training images)::
     L_depth = sg(V_z ** zeta_depth) * ( (t - t_gt)^2 / V_z + log V_z )   (valid-depth pixels; t along the ray)
     L = mean(L_color) + lambda_depth * mean_valid(L_depth) + distortion * mean(D)
 
+(``lambda_depth`` may start higher and ramp down: :func:`depth_weight`.)
+
 ``D`` is the Mip-NeRF 360 distortion of each ray's weights (``kernels.composite``; metres, along the
 ray): it pulls a ray's weight into one compact interval, against floaters and fog on walls.
 
@@ -99,6 +101,9 @@ class FitConfig:
     zeta: float = 1.0  # beta-NLL exponent of the colour term (0 = plain NLL); 1 beat 0.5 on depth (docs/RESULTS.md)
     zeta_depth: float = 1.0  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
     lambda_depth: float = 0.1  # weight of the depth NLL
+    lambda_depth_start: float = 0.0  # depth weight at step 0, moving log-linearly to lambda_depth over the first
+    # lambda_depth_ramp of the steps (0 = lambda_depth throughout): strong depth while the geometry forms (docs/BENCHMARKS.md)
+    lambda_depth_ramp: float = 0.5
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
     distortion: float = 0.0  # weight of the Mip-NeRF 360 distortion loss (0 = off; docs/BENCHMARKS.md)
@@ -142,7 +147,11 @@ class FitConfig:
         for name in ("iters", "batch_rays", "every", "downscale", "grid_resolution"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("lambda_depth", "distortion"):
+        if not 0.0 < self.lambda_depth_ramp <= 1.0:
+            raise ValueError(f"lambda_depth_ramp must be in (0, 1], got {self.lambda_depth_ramp}")
+        if self.lambda_depth_start > 0 and self.lambda_depth <= 0:
+            raise ValueError("lambda_depth_start needs lambda_depth > 0 (the ramp is log-linear)")
+        for name in ("lambda_depth", "lambda_depth_start", "distortion"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.appearance not in APPEARANCES:
@@ -488,26 +497,37 @@ def unseen_cells(frames: list[Frame], grid: OccupancyGrid, stride: int = 8, near
 # loss
 
 
+def depth_weight(it: int, cfg: FitConfig) -> float:
+    """The depth term's weight at step ``it``: ``lambda_depth``, or with ``lambda_depth_start`` > 0 a log-linear
+    ramp from it to ``lambda_depth`` over the first ``lambda_depth_ramp * iters`` steps."""
+    if cfg.lambda_depth_start <= 0:
+        return cfg.lambda_depth
+    p = min(1.0, it / max(1.0, cfg.lambda_depth_ramp * cfg.iters))
+    return math.exp((1 - p) * math.log(cfg.lambda_depth_start) + p * math.log(cfg.lambda_depth))
+
+
 def unerf_loss(out, rgb_gt: torch.Tensor, t_gt: torch.Tensor, cfg: FitConfig,
-               color: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+               color: torch.Tensor | None = None, lambda_depth: float | None = None) -> tuple[torch.Tensor, dict]:
     """beta-NLL color + lambda * depth NLL (+ the distortion term; module docstring). Returns the loss and
     float stats.
 
     ``color`` [R, 3]: the colour to compare with ``rgb_gt`` (default ``out.color``; the per-frame
-    appearance passes the transformed one)."""
+    appearance passes the transformed one). ``lambda_depth``: the depth weight (default ``cfg.lambda_depth``;
+    the fit passes :func:`depth_weight` of the step)."""
+    lam = cfg.lambda_depth if lambda_depth is None else lambda_depth
     vc = out.color_var + cfg.color_var_floor
     se = ((out.color if color is None else color) - rgb_gt) ** 2  # [R, 3]
     nll_c = (se / vc[:, None] + torch.log(vc)[:, None]).mean(1)
     w = vc.detach() ** cfg.zeta if cfg.zeta > 0 else torch.ones_like(vc)
     l_color = (w * nll_c).mean()
     valid = t_gt > 0
-    if bool(valid.any()) and cfg.lambda_depth > 0:
+    if bool(valid.any()) and lam > 0:
         vz = out.depth_var[valid] + cfg.depth_var_floor
         wz = vz.detach() ** cfg.zeta_depth if cfg.zeta_depth > 0 else torch.ones_like(vz)
         l_depth = (wz * ((out.depth[valid] - t_gt[valid]) ** 2 / vz + torch.log(vz))).mean()
     else:
         l_depth = torch.zeros((), dtype=l_color.dtype)
-    loss = l_color + cfg.lambda_depth * l_depth
+    loss = l_color + lam * l_depth
     l_dist = out.distortion.mean() if out.distortion.numel() else out.distortion.sum()
     if cfg.distortion > 0:
         loss = loss + cfg.distortion * l_dist
@@ -738,10 +758,11 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             o, d = poses(o, d, img)
         out_r = render_rays(model, grid, o, d, cfg.march, jitter=jitter, guide_t=t_gt, prune=cfg.train_prune,
                             backend=cfg.backend)
+        lam = depth_weight(it, cfg)
         if appearance is None:
-            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg)
+            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg, lambda_depth=lam)
         else:
-            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg, color=appearance(out_r.color, img))
+            loss, stats = unerf_loss(out_r, rgb_gt, t_gt, cfg, color=appearance(out_r.color, img), lambda_depth=lam)
             loss = loss + cfg.appearance_reg * appearance.penalty()
         if poses is not None:
             loss = loss + cfg.pose_reg * poses.penalty()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from fastunc.demo_scene import make_demo_scene
-from fastunc.fit import FitConfig, TrainingDiverged, fit, load_run, read_config_file
+from fastunc.fit import FitConfig, TrainingDiverged, depth_weight, fit, load_run, read_config_file
 from fastunc.metrics import psnr
 from fastunc.nerf_eval import EvalConfig, evaluate
 from fastunc.scene import load_scene
@@ -152,6 +152,10 @@ def test_bad_run_folders_and_configs(tmp_path):
         FitConfig(distortion=-0.1).validate()
     with pytest.raises(ValueError, match="table_half"):
         FitConfig.from_dict({"field": {"table_half": "yes"}}).validate()
+    with pytest.raises(ValueError, match="lambda_depth_ramp"):
+        FitConfig(lambda_depth_start=1.0, lambda_depth_ramp=0.0).validate()
+    with pytest.raises(ValueError, match="lambda_depth_start needs"):
+        FitConfig(lambda_depth_start=1.0, lambda_depth=0.0).validate()
     bad = tmp_path / "c.json"
     bad.write_text("{\n  \"iters\": 3,\n}")
     with pytest.raises(ValueError, match="c.json:3"):
@@ -177,6 +181,18 @@ def _wall_frame(invalid: slice, H=32, W=32):
 
 def _cell_of(grid, p):
     return int(grid.cell_index(torch.tensor([p], dtype=torch.float32))[0])
+
+
+def test_depth_weight_ramps_log_linearly_then_holds():
+    const = FitConfig(lambda_depth=0.1)
+    assert [depth_weight(it, const) for it in (0, 500, 5000)] == [0.1, 0.1, 0.1]
+    cfg = FitConfig(iters=1000, lambda_depth=0.1, lambda_depth_start=1.0, lambda_depth_ramp=0.4)
+    w = np.array([depth_weight(it, cfg) for it in range(1000)])
+    assert w[0] == pytest.approx(1.0)
+    assert depth_weight(200, cfg) == pytest.approx(0.1 ** 0.5)  # halfway in log space
+    assert np.all(w[400:] == pytest.approx(0.1)) and np.all(np.diff(w[:401]) < 0)
+    steps = np.diff(np.log(w[:401]))  # equal ratios from step to step
+    assert np.allclose(steps, steps[0])
 
 
 def test_unseen_cells_seed_what_invalid_pixels_look_at():
