@@ -32,9 +32,12 @@ training poses are written to ``poses_refined.txt`` (poses.txt format) and their
 ``metrics.json``; candidates and the viewer take the refined cameras (:func:`run_train_poses`), while
 E-SCRNet's scene coordinates and the TSDF still use the scene's own poses.
 
-The occupancy grid starts from the back-projected training depth (dilated) and is refreshed from
-the field's density during training (cells the field finds empty are pruned; the depth prior
-keeps the rest). Training rays with measured depth use depth-guided sampling around it.
+The occupancy grid starts from the back-projected training depth (dilated). With ``grid_update_every`` > 0
+it is refreshed from the field's density during training (``max(0.9 * old, new)``, thresholded; never
+outside the depth prior) — but the prior marks its cells at density 1e3, so a refresh prunes none of them
+before ~72 refreshes (1e3 * 0.9^k > threshold): in fits of the default length it is a no-op that costs
+time, and it is off by default (docs/BENCHMARKS.md). Training rays with measured depth use depth-guided
+sampling around it.
 
 Run folder (``--out``): ``config.json`` (resolved), ``checkpoint.pt`` (atomic; model, optimiser,
 grid, iteration), ``metrics.json``, ``preview/*.png`` (held-out frame: RGB, depth, colour sigma,
@@ -124,7 +127,8 @@ class FitConfig:
     grid_dilate: int = 1  # dilation (cells) of the depth-derived occupancy
     grid_unknown_stride: int = 0  # seed cells invalid-depth pixels look at, every N-th pixel (0 = off; 8 measured
     # on RedKitchen: +0.6 dB but depth MAE 9.5 -> 24.7 cm, docs/RESULTS.md): unseen_cells
-    grid_update_every: int = 200  # refresh period (steps); 0 = never
+    grid_update_every: int = 0  # refresh period (steps); 0 = never (the default: every 200 steps pruned no cell in
+    # 1200-step fits of the demo and RedKitchen, training bit-identical, 13-50 s slower; module docstring)
     grid_warmup: int = 400  # first refresh after this many steps
     grid_threshold: float = 0.5  # density (1/m) under which a cell is pruned
     bounds_percentile: float = 0.5  # scene AABB from depth percentiles ...
@@ -160,6 +164,7 @@ class FitConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         self.field.use_bf16()  # validates the option string
+        self.march.for_render()  # validates render_step
         if not isinstance(self.field.table_half, bool):
             raise ValueError(f"field.table_half must be true or false, got {self.field.table_half!r}")
         return self
@@ -580,7 +585,7 @@ def _gen(seed: int, it: int, stream: int) -> torch.Generator:
 
 # options added after runs were made whose new default changes what an existing field renders: a
 # checkpoint written before the option existed keeps the behaviour it was trained with
-_LEGACY_DEFAULTS = {"march": {"exit_sample": False}}
+_LEGACY_DEFAULTS = {"march": {"exit_sample": False, "render_step": 0.0}}
 
 
 def _with_legacy_defaults(saved: dict) -> dict:

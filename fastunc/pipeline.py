@@ -681,7 +681,9 @@ DEMO_SETTINGS: dict = {
     "k": 16,
     # the synthetic scene's poses are exact and its exposure fixed: camera refinement and per-frame colour
     # (FitConfig's defaults, for real captures) cost it 0.8 dB and a third of the views' median gain
-    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none"},
+    # its depth is exact: a depth weight of 0.3 (real captures keep 0.1) buys -0.6 cm depth MAE for -1.2 dB
+    # (docs/BENCHMARKS.md, "the depth weight")
+    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none", "lambda_depth": 0.3},
     "candidates": {"n": 48},
     "render": {},
     # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the

@@ -20,7 +20,7 @@ marching and compositing are the Taichi kernels (``backend="taichi"``) or their 
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 import torch.nn as nn
@@ -83,6 +83,15 @@ class MarchConfig:
     guide_step: float = 0.01  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
     exit_sample: bool = True  # end unstopped rays on an opaque sample where they leave the box (render_rays)
+    render_step: float = 0.01  # marching step of full renders (render_image: eval, views, viewer), which have no
+    # depth guide: the guide step the training sampled surfaces at (demo +1.5 dB and -0.1 cm depth MAE over `step`,
+    # RedKitchen level; docs/BENCHMARKS.md); 0 = `step` (runs saved before it)
+
+    def for_render(self) -> "MarchConfig":
+        """This config as :func:`render_image` marches: ``step`` = ``render_step`` (unless 0)."""
+        if self.render_step < 0:
+            raise ValueError(f"march.render_step must be >= 0, got {self.render_step}")
+        return replace(self, step=self.render_step) if self.render_step > 0 else self
 
 
 class _TruncExp(torch.autograd.Function):
@@ -398,6 +407,8 @@ def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, 
     pixels the field leaves empty are flagged as uncertain (what eval, previews and the
     rendered-view pruning want); ``False`` gives the bare composited variances.
 
+    Rays march at ``march.render_step`` (:meth:`MarchConfig.for_render`): there is no depth guide here.
+
     Args:
         K: [3, 3] intrinsics; c2w: [4, 4] camera-to-world (numpy or torch).
         H, W: image size.
@@ -407,6 +418,7 @@ def render_image(model: UNeRF, grid: OccupancyGrid, march: MarchConfig, K, c2w, 
         ``depth_var`` [H, W] (m^2, of the z-depth), ``opacity`` [H, W], ``depth_median`` [H, W] (z-depth of
         the median of each ray's weights: sharp at depth edges where ``depth`` averages; 0 where empty).
     """
+    march = march.for_render()
     K = torch.as_tensor(K, dtype=torch.float32)
     c2w = torch.as_tensor(c2w, dtype=torch.float32)
     v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")

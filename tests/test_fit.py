@@ -1,5 +1,6 @@
 """U-NeRF fitting on a tiny demo scene: learning, exact resume, divergence, eval, bad run folders."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -459,6 +460,29 @@ def test_a_checkpoint_from_before_the_exit_sample_renders_as_it_was_trained(tiny
     assert load_run(out)[2].march.exit_sample is False
     # a config file written by a user gets the current defaults, not the legacy ones
     assert FitConfig.from_dict({"march": {"step": 0.02}}).march.exit_sample == MarchConfig().exit_sample
+
+
+def test_renders_march_at_render_step_and_old_runs_at_their_step(tiny_scene, tmp_path):
+    out = tmp_path / "run"
+    fit(tiny_cfg(tiny_scene, out, iters=20, march=tiny_march(render_step=0.005)), progress=False)
+    model, grid, cfg, ck = load_run(out)
+    f = load_scene(tiny_scene, split="test").frames[0]
+    H, W = f.hw
+
+    def render(**kw):
+        return render_image(model, grid, dataclasses.replace(cfg.march, **kw), f.K, f.c2w, H, W)
+
+    fine, coarse = render(), render(render_step=0.0)  # 0: the training's `step` (0.02)
+    assert np.array_equal(fine["rgb"], render(step=0.005, render_step=0.0)["rgb"])  # the same marching
+    assert np.array_equal(coarse["depth"], render(step=0.02, render_step=0.0)["depth"])
+    assert np.abs(fine["depth"] - coarse["depth"]).max() > 1e-3  # and a different one from `step`
+    with pytest.raises(ValueError, match="render_step"):
+        render(render_step=-0.01)
+    # a run saved before render_step existed renders at its `step`, as it did
+    del ck["config"]["march"]["render_step"]
+    torch.save(ck, out / "checkpoint.pt")
+    assert load_run(out)[2].march.render_step == 0.0
+    assert MarchConfig().render_step == MarchConfig().guide_step  # the new default: the step surfaces trained at
 
 
 def test_exit_sample_trains_the_pixels_without_depth(tiny_scene, tmp_path):
