@@ -585,7 +585,7 @@ def _gen(seed: int, it: int, stream: int) -> torch.Generator:
 
 # options added after runs were made whose new default changes what an existing field renders: a
 # checkpoint written before the option existed keeps the behaviour it was trained with
-_LEGACY_DEFAULTS = {"march": {"exit_sample": False, "render_step": 0.0}}
+_LEGACY_DEFAULTS = {"march": {"exit_sample": False}}
 
 
 def _with_legacy_defaults(saved: dict) -> dict:

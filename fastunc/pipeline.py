@@ -149,10 +149,16 @@ class PipelineConfig:
         return cls(**copy.deepcopy(d))
 
     def merged(self, other: dict) -> "PipelineConfig":
-        """A copy with ``other``'s top-level values and table entries laid over this one's."""
+        """A copy with ``other``'s top-level values and table entries laid over this one's (nested tables, such
+        as ``fit.march``, entry by entry too)."""
+        def lay(base, top):
+            if not (isinstance(base, dict) and isinstance(top, dict)):
+                return top
+            return {**base, **{k: lay(base.get(k), v) for k, v in top.items()}}
+
         d = asdict(self)
         for k, v in other.items():
-            d[k] = {**d[k], **v} if k in SECTIONS and isinstance(v, dict) else v
+            d[k] = lay(d[k], v) if k in SECTIONS else v
         return PipelineConfig.from_dict(d)
 
     def validate(self) -> "PipelineConfig":
@@ -681,9 +687,11 @@ DEMO_SETTINGS: dict = {
     "k": 16,
     # the synthetic scene's poses are exact and its exposure fixed: camera refinement and per-frame colour
     # (FitConfig's defaults, for real captures) cost it 0.8 dB and a third of the views' median gain
-    # its depth is exact: a depth weight of 0.3 (real captures keep 0.1) buys -0.6 cm depth MAE for -1.2 dB
-    # (docs/BENCHMARKS.md, "the depth weight")
-    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none", "lambda_depth": 0.3},
+    # its depth is exact and its surfaces sharp: a depth weight of 0.3 (real captures keep 0.1: -0.6 cm depth MAE
+    # for -1.2 dB) and renders marched at the 1 cm the surfaces trained at (+1.5 dB; RedKitchen gains nothing and
+    # renders 36 % slower, so real captures keep `step`); docs/BENCHMARKS.md, "the depth weight, the render step"
+    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none", "lambda_depth": 0.3,
+            "march": {"render_step": 0.01}},
     "candidates": {"n": 48},
     "render": {},
     # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the

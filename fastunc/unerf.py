@@ -83,9 +83,9 @@ class MarchConfig:
     guide_step: float = 0.01  # marching step inside the guide interval
     t_thresh: float = 1e-4  # early-termination transmittance
     exit_sample: bool = True  # end unstopped rays on an opaque sample where they leave the box (render_rays)
-    render_step: float = 0.01  # marching step of full renders (render_image: eval, views, viewer), which have no
-    # depth guide: the guide step the training sampled surfaces at (demo +1.5 dB and -0.1 cm depth MAE over `step`,
-    # RedKitchen level; docs/BENCHMARKS.md); 0 = `step` (runs saved before it)
+    render_step: float = 0.0  # marching step of full renders (render_image: eval, views, viewer), which have no
+    # depth guide; 0 = `step`. The demo preset renders at the guide step its surfaces trained at, 0.01 (+1.5 dB,
+    # -0.1 cm depth MAE); RedKitchen gains nothing from it at 36 % fewer rays/s (docs/BENCHMARKS.md)
 
     def for_render(self) -> "MarchConfig":
         """This config as :func:`render_image` marches: ``step`` = ``render_step`` (unless 0)."""

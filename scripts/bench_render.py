@@ -48,7 +48,9 @@ def tiny_demo_run(root: Path) -> Path:
 
 
 def profile_view(model, grid, march, K, c2w, H, W, chunk: int, backend: str) -> dict:
-    """Seconds per phase of rendering one view, summed over chunks (render_rays, step by step)."""
+    """Seconds per phase of rendering one view, summed over chunks (render_rays, step by step), marching
+    at ``march.render_step`` as render_image does."""
+    march = march.for_render()
     K = torch.as_tensor(K, dtype=torch.float32)
     c2w = torch.as_tensor(c2w, dtype=torch.float32)
     v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
@@ -105,7 +107,7 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=6, help="timed candidate views (default 6)")
     ap.add_argument("--width", type=int)
     ap.add_argument("--height", type=int)
-    ap.add_argument("--step", type=float, help="override the march step (m) for rendering")
+    ap.add_argument("--step", type=float, help="override the render step (m; MarchConfig.render_step)")
     ap.add_argument("--exit-sample", choices=("on", "off"),
                     help="override the run's MarchConfig.exit_sample for rendering")
     ap.add_argument("--chunk", type=int, default=1 << 15)
@@ -118,7 +120,7 @@ def main() -> int:
         tmp = tempfile.TemporaryDirectory(prefix="bench_render_")
         run = tiny_demo_run(Path(tmp.name))
     model, grid, cfg, ck = load_run(run)
-    march = dataclasses.replace(cfg.march, step=args.step) if args.step else cfg.march
+    march = dataclasses.replace(cfg.march, render_step=args.step) if args.step else cfg.march
     if args.exit_sample:
         march = dataclasses.replace(march, exit_sample=args.exit_sample == "on")
     H0, W0 = ck["image_hw"]
@@ -155,7 +157,7 @@ def main() -> int:
     Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     total = sum(prof["seconds"].values())
     print(f"render benchmark: {Path(cfg.scene).name} run at iteration {res['iteration']}, {W}x{H}, "
-          f"{machine_info()['threads']} threads, march step {march.step} m, exit sample "
+          f"{machine_info()['threads']} threads, render step {march.for_render().step} m, exit sample "
           f"{'on' if march.exit_sample else 'off'}")
     print(f"  {'views':>6} {'s/view':>8} {'rays/s':>10} {'views/min':>10}")
     print(f"  {args.views:>6} {sec / args.views:>8.2f} {rays_s:>10.0f} {res['views_per_minute']:>10.1f}")

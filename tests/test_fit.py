@@ -478,11 +478,10 @@ def test_renders_march_at_render_step_and_old_runs_at_their_step(tiny_scene, tmp
     assert np.abs(fine["depth"] - coarse["depth"]).max() > 1e-3  # and a different one from `step`
     with pytest.raises(ValueError, match="render_step"):
         render(render_step=-0.01)
-    # a run saved before render_step existed renders at its `step`, as it did
+    # a run saved before render_step existed renders at its `step`, as it did (and as the default does)
     del ck["config"]["march"]["render_step"]
     torch.save(ck, out / "checkpoint.pt")
-    assert load_run(out)[2].march.render_step == 0.0
-    assert MarchConfig().render_step == MarchConfig().guide_step  # the new default: the step surfaces trained at
+    assert load_run(out)[2].march.render_step == MarchConfig().render_step == 0.0
 
 
 def test_exit_sample_trains_the_pixels_without_depth(tiny_scene, tmp_path):
