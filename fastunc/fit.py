@@ -105,7 +105,8 @@ class FitConfig:
     zeta_depth: float = 1.0  # the same stop-gradient variance weight on the depth term (0 = plain NLL)
     lambda_depth: float = 0.1  # weight of the depth NLL
     lambda_depth_start: float = 0.0  # depth weight at step 0, moving log-linearly to lambda_depth over the first
-    # lambda_depth_ramp of the steps (0 = lambda_depth throughout): strong depth while the geometry forms (docs/BENCHMARKS.md)
+    # lambda_depth_ramp of the steps (0 = lambda_depth throughout, the default: on the demo a ramp 1 -> 0.1 lost to a
+    # constant 0.1 on colour and depth, docs/BENCHMARKS.md)
     lambda_depth_ramp: float = 0.5
     color_var_floor: float = 1e-4  # added to the rendered color variance in the loss
     depth_var_floor: float = 1e-4  # added to the rendered depth variance in the loss (m^2)
