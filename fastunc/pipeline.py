@@ -687,11 +687,10 @@ DEMO_SETTINGS: dict = {
     "k": 16,
     # the synthetic scene's poses are exact and its exposure fixed: camera refinement and per-frame colour
     # (FitConfig's defaults, for real captures) cost it 0.8 dB and a third of the views' median gain
-    # its depth is exact and its surfaces sharp: a depth weight of 0.3 (real captures keep 0.1: -0.6 cm depth MAE
-    # for -1.2 dB) and renders marched at the 1 cm the surfaces trained at (+1.5 dB; RedKitchen gains nothing and
-    # renders 36 % slower, so real captures keep `step`); docs/BENCHMARKS.md, "the depth weight, the render step"
-    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none", "lambda_depth": 0.3,
-            "march": {"render_step": 0.01}},
+    # lambda_depth 0.3 and march.render_step 0.01 meet the demo fit's quality targets (32.7 dB, 1.21 cm) but
+    # shrink the views' gain over the control (median -0.05 to -0.23 cm over three fits against -0.19 / -0.26 cm):
+    # not taken (docs/RESULTS.md, "The depth weight and the render step")
+    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none"},
     "candidates": {"n": 48},
     "render": {},
     # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the

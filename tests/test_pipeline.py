@@ -195,9 +195,10 @@ def test_config_errors(scene, tmp_path):
         _cfg(scene, tmp_path).merged({"fit": {"itres": 3}}).validate()
     with pytest.raises(ValueError, match="set by the pipeline"):
         _cfg(scene, tmp_path).merged({"scr": {"extra": ["a"]}}).validate()
-    # nested tables merge entry by entry: a user's march step keeps the demo's render step
-    demo = PipelineConfig(scene="x").merged(pl.DEMO_SETTINGS).merged({"fit": {"march": {"step": 0.03}}})
-    assert demo.fit["march"] == {"step": 0.03, "render_step": 0.01} and demo.fit["lambda_depth"] == 0.3
+    # nested tables merge entry by entry: a user's march step keeps a preset's render step
+    preset = PipelineConfig(scene="x").merged({"fit": {"lambda_depth": 0.3, "march": {"render_step": 0.01}}})
+    both = preset.merged({"fit": {"march": {"step": 0.03}}})
+    assert both.fit["march"] == {"step": 0.03, "render_step": 0.01} and both.fit["lambda_depth"] == 0.3
     with pytest.raises(ValueError, match="unknown option"):
         PipelineConfig(scene="x").merged({"fit": {"march": {"stepp": 0.1}}}).validate()
     with pytest.raises(ValueError, match="k"):
