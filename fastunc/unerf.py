@@ -84,8 +84,9 @@ class MarchConfig:
     t_thresh: float = 1e-4  # early-termination transmittance
     exit_sample: bool = True  # end unstopped rays on an opaque sample where they leave the box (render_rays)
     render_step: float = 0.0  # marching step of full renders (render_image: eval, views, viewer), which have no
-    # depth guide; 0 = `step`. The demo preset renders at the guide step its surfaces trained at, 0.01 (+1.5 dB,
-    # -0.1 cm depth MAE); RedKitchen gains nothing from it at 36 % fewer rays/s (docs/BENCHMARKS.md)
+    # depth guide; 0 = `step` (the default). 0.01, the guide step the surfaces trained at, renders the demo +1.5 dB
+    # and -0.1 cm depth MAE sharper but shrank its views' gain over the control; RedKitchen gains nothing at 36 %
+    # fewer rays/s (docs/BENCHMARKS.md, docs/RESULTS.md)
 
     def for_render(self) -> "MarchConfig":
         """This config as :func:`render_image` marches: ``step`` = ``render_step`` (unless 0)."""
