@@ -257,15 +257,21 @@ class FrameColorAffine(torch.nn.Module):
     ``b_i = b[i] - mean(b)``, so they average to the identity over the frames.  Without that the
     field and the transforms can trade a common colour shift freely and the field's own (neutral)
     colour drifts: on RedKitchen the uncentred form lost 1.4 dB of raw test PSNR while gaining 0.6 dB
-    after an affine fit (docs/BENCHMARKS.md).  Colours are linear [0, 1] RGB as rendered."""
+    after an affine fit (docs/BENCHMARKS.md).  Colours are linear [0, 1] RGB as rendered.
 
-    def __init__(self, n_frames: int):
+    ``centred=False`` applies ``A[i]``, ``b[i]`` as they are: frames fitted independently against a
+    frozen field (``fastunc eval --align-steps``), where there is no common shift to trade."""
+
+    def __init__(self, n_frames: int, centred: bool = True):
         super().__init__()
+        self.centred = centred
         self.A = torch.nn.Parameter(torch.eye(3).repeat(n_frames, 1, 1))
         self.b = torch.nn.Parameter(torch.zeros(n_frames, 3))
 
     def transforms(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The centred transforms: ``A`` [N, 3, 3] (mean I) and ``b`` [N, 3] (mean 0)."""
+        """The applied transforms: ``A`` [N, 3, 3] and ``b`` [N, 3] (centred: mean I and 0)."""
+        if not self.centred:
+            return self.A, self.b
         eye = torch.eye(3, dtype=self.A.dtype)
         return eye + self.A - self.A.mean(0, keepdim=True), self.b - self.b.mean(0, keepdim=True)
 
@@ -303,15 +309,21 @@ class FramePoseCorrection(torch.nn.Module):
     Parameters ``omega`` and ``tau`` [N, 3] (``N`` training frames in :class:`RayData` order), zero
     at the start.  Like :class:`FrameColorAffine` the applied corrections are *centred* (the mean
     ω and τ over the frames are subtracted), so the frames cannot drift together and the world frame
-    stays the one of the input poses (renders at the scene's poses still line up)."""
+    stays the one of the input poses (renders at the scene's poses still line up).
 
-    def __init__(self, n_frames: int):
+    ``centred=False`` applies ``omega[i]``, ``tau[i]`` as they are: held-out cameras aligned one by one to a
+    frozen field (``fastunc eval --align-steps``), which has its world already."""
+
+    def __init__(self, n_frames: int, centred: bool = True):
         super().__init__()
+        self.centred = centred
         self.omega = torch.nn.Parameter(torch.zeros(n_frames, 3))
         self.tau = torch.nn.Parameter(torch.zeros(n_frames, 3))
 
     def corrections(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The centred corrections: ``omega`` [N, 3] (radians) and ``tau`` [N, 3] (metres), mean 0."""
+        """The applied corrections: ``omega`` [N, 3] (radians) and ``tau`` [N, 3] (metres); centred: mean 0."""
+        if not self.centred:
+            return self.omega, self.tau
         return self.omega - self.omega.mean(0, keepdim=True), self.tau - self.tau.mean(0, keepdim=True)
 
     def forward(self, origins_R3: torch.Tensor, dirs_R3: torch.Tensor, img_R: torch.Tensor):

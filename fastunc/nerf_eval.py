@@ -14,28 +14,38 @@ cameras (``appearance = "nearest"``, the default: :func:`fastunc.fit.nearest_app
 alone) and reports ``psnr_neutral``, the identity transform's, beside it (``appearance = "neutral"``
 makes that the headline); ``psnr_affine`` does not depend on the choice.  A fit that refined its cameras is rendered
 at each held-out pose moved into the field's world (:func:`fastunc.fit.transfer_to_world`).
+
+With ``align_steps`` > 0 the held-out cameras are then also *aligned* to the frozen field (:func:`align_poses`,
+BARF's test-time photometric pose optimisation): each frame's pose and an affine colour transform of its own
+are fitted to its image, and the frames are rendered again there (``aligned``: PSNR raw, PSNR after the
+per-image affine fit, depth error, how far the cameras moved).  It uses the held-out images, so it is an
+oracle like ``psnr_affine``, never a headline: the gap it closes is what the held-out frames' own pose
+errors (and the field's world offset) cost, as against what the field renders wrong.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .fit import load_run, nearest_appearance, preview_panel, transfer_to_world
+import torch
+
+from .fit import FrameColorAffine, FramePoseCorrection, RayData, load_run, nearest_appearance, preview_panel, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
 from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
 from .progress import progress_bar
 from .scene import load_spaced
-from .unerf import render_image
+from .unerf import render_image, render_rays
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvalConfig", "evaluate", "APPEARANCES"]
+__all__ = ["EvalConfig", "evaluate", "align_poses", "APPEARANCES"]
 
 APPEARANCES = ("nearest", "neutral")  # how a held-out frame is coloured (module docstring)
 
@@ -49,10 +59,74 @@ class EvalConfig:
     json: str | None = None  # output JSON (default RUN/eval/eval_<split>.json); its pictures go beside it
     seed: int = 0  # random-ordering baseline
     appearance: str = "nearest"  # colour of a held-out frame: "nearest" training cameras' transform, or "neutral"
+    align_steps: int = 0  # test-time pose alignment steps (0 = off; module docstring)
+    align_rays: int = 4096  # rays per alignment step, drawn over all held-out frames
+    align_lr: float = 1e-3  # the poses' peak Adam learning rate (radians, metres; cosine decay to a tenth)
 
     def __post_init__(self):
         if self.appearance not in APPEARANCES:
             raise ValueError(f"eval: appearance must be one of {APPEARANCES}, got {self.appearance!r}")
+        for name in ("align_steps", "align_rays"):
+            if getattr(self, name) < (0 if name == "align_steps" else 1):
+                raise ValueError(f"eval: {name} must be >= {0 if name == 'align_steps' else 1}, "
+                                 f"got {getattr(self, name)}")
+        if not self.align_lr > 0:
+            raise ValueError(f"eval: align_lr must be > 0, got {self.align_lr}")
+
+
+def align_poses(model, grid, fcfg, frames, c2w_M44: np.ndarray, *, steps: int, rays: int = 4096,
+                lr: float = 1e-3, seed: int = 0, progress: bool = True) -> tuple[np.ndarray, dict]:
+    """Align held-out cameras to a frozen field by their images (test-time photometric pose optimisation).
+
+    Each frame ``m`` gets an SE(3) correction (:class:`fastunc.fit.FramePoseCorrection`, uncentred: rotation
+    about the camera centre, world translation) and an affine colour transform
+    (:class:`fastunc.fit.FrameColorAffine`, uncentred, so exposure does not pull the pose); both are fitted by
+    Adam to the squared colour error of random rays over all frames (``rays`` per step, marched as a render:
+    ``render_step``, no depth guide), the poses at ``lr`` and the colours at ten times it, cosine-decayed to a
+    tenth.  The field, its occupancy grid and the fit's own cameras do not change.
+
+    Args:
+        frames: M held-out frames (their images and intrinsics; their poses are ignored).
+        c2w_M44: [M, 4, 4] starting camera-to-world poses in the field's world.
+
+    Returns:
+        the aligned poses [M, 4, 4] (float64) and how far they moved
+        (``mean_cm``, ``max_cm``, ``mean_deg``, ``max_deg``, ``seconds``, ``loss_first``, ``loss_last``).
+    """
+    data = RayData(frames)
+    data.c2w = torch.as_tensor(np.asarray(c2w_M44), dtype=torch.float32)
+    poses, colour = FramePoseCorrection(len(frames), centred=False), FrameColorAffine(len(frames), centred=False)
+    opt = torch.optim.Adam([{"params": list(poses.parameters()), "lr": lr, "base_lr": lr},
+                            {"params": list(colour.parameters()), "lr": 10 * lr, "base_lr": 10 * lr}],
+                           betas=(0.9, 0.99))
+    march = fcfg.march.for_render()
+    was = [p.requires_grad for p in model.parameters()]
+    model.requires_grad_(False)  # frozen: the encoding then skips its table gradient
+    losses, t0 = [], time.perf_counter()
+    try:
+        gen = torch.Generator().manual_seed(seed)
+        for it in progress_bar(range(steps), desc="align poses", unit="it", disable=not progress):
+            f = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(1, steps)))
+            for g in opt.param_groups:
+                g["lr"] = g["base_lr"] * f
+            o, d, rgb_gt, _, img = data.batch(rays, gen)
+            o, d = poses(o, d, img)
+            out = render_rays(model, grid, o, d, march, jitter=torch.rand(rays, generator=gen) * 0.999,
+                              backend=fcfg.backend)
+            loss = ((colour(out.color, img) - rgb_gt) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+    finally:
+        for p, w in zip(model.parameters(), was):
+            p.requires_grad_(w)
+    aligned = poses.refined(torch.as_tensor(np.asarray(c2w_M44), dtype=torch.float64)).numpy()
+    n = max(1, min(20, steps // 10))
+    moved = {**poses.moved(), "seconds": time.perf_counter() - t0,
+             "loss_first": float(np.mean(losses[:n])) if losses else float("nan"),
+             "loss_last": float(np.mean(losses[-n:])) if losses else float("nan")}
+    return aligned, moved
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
@@ -112,6 +186,23 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             atomic_write_png(first_png,
                              preview_panel(r, f, (float(d.min()), float(d.max())) if d.size else (0.0, 5.0)))
     seconds = time.perf_counter() - t0
+    aligned = None
+    if cfg.align_steps:
+        start = scene_c2w if field_c2w is None else field_c2w
+        c2w_al, moved = align_poses(model, grid, fcfg, frames, start, steps=cfg.align_steps, rays=cfg.align_rays,
+                                    lr=cfg.align_lr, seed=cfg.seed, progress=progress)
+        al = {"psnr": [], "psnr_affine": [], "err": []}
+        for i, f in enumerate(frames):
+            r = render_image(model, grid, fcfg.march, f.K, c2w_al[i], *f.hw, backend=fcfg.backend)
+            gt = f.rgb.astype(np.float32) / 255.0
+            al["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
+            rgb = r["rgb"] if app is None else r["rgb"] @ app[0][i].T + app[1][i]
+            al["psnr"].append(psnr(np.clip(rgb, 0, 1), gt))
+            al["err"].append(np.abs(r["depth"] - f.depth)[f.valid])
+        aligned = {"steps": cfg.align_steps, "rays": cfg.align_rays, "lr": cfg.align_lr,
+                   "psnr": float(np.mean(al["psnr"])), "psnr_affine": float(np.mean(al["psnr_affine"])),
+                   **_abs_stats(np.concatenate(al["err"]), "depth"), "moved": moved,
+                   "per_frame_psnr": [float(x) for x in al["psnr"]]}
     abs_all = np.concatenate(abs_err)
     res = {
         "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
@@ -131,6 +222,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "eval_seconds": seconds,
         "per_frame_psnr": [float(x) for x in per["psnr"]],
         "frames": [f.name for f in frames],
+        **({"aligned": aligned} if aligned is not None else {}),
     }
     fr = np.arange(cfg.ause_steps) / cfg.ause_steps
     panels = {f"{kind} sparsification, AUSE {res[f'ause_{kind}']:.3f} (random {res[f'ause_{kind}_random']:.3f})":
@@ -168,7 +260,7 @@ def _abs_stats(err: np.ndarray, prefix: str) -> dict:
 
 def _cli(args) -> int:
     res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json,
-                              appearance=args.appearance))
+                              appearance=args.appearance, align_steps=args.align_steps))
     colour = (f" (nearest training cameras' colour; neutral {res['psnr_neutral']:.2f} dB)"
               if res["appearance"] == "nearest" else "")
     print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB{colour}, "
@@ -179,6 +271,13 @@ def _cli(args) -> int:
     print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "
           f"depth {res['ause_depth']:.3f} (random {res['ause_depth_random']:.3f}); Spearman color "
           f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")
+    if "aligned" in res:
+        a, m = res["aligned"], res["aligned"]["moved"]
+        print(f"  held-out cameras aligned to the field ({a['steps']} steps, {m['seconds']:.0f} s; moved "
+              f"{m['mean_cm']:.2f} cm / {m['mean_deg']:.2f}° on average, max {m['max_cm']:.2f} cm / {m['max_deg']:.2f}°): "
+              f"PSNR {a['psnr']:.2f} dB, {a['psnr_affine']:.2f} dB after the affine fit; depth MAE "
+              f"{100 * a['depth_mae_m']:.2f} cm (95th percentile {100 * a['depth_p95_m']:.2f}) - an oracle (it uses "
+              "the held-out images), not a score")
     return 0
 
 
@@ -192,4 +291,8 @@ def register_cli(sub) -> None:
     p.add_argument("--appearance", choices=APPEARANCES, default="nearest",
                    help="a fit with per-frame colour transforms: colour each frame by the mean transform of its "
                    "nearest training cameras (default) or render the neutral colour (the identity); both are reported")
+    p.add_argument("--align-steps", type=int, default=0,
+                   help="also align each held-out camera to the frozen field by its own image for N steps (BARF's "
+                   "test-time pose optimisation) and report the scores there: an oracle telling the held-out "
+                   "frames' pose error from the field's (0 = off, the default; 300 is a start)")
     p.set_defaults(func=_cli)

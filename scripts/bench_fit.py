@@ -22,7 +22,7 @@ from pathlib import Path
 from fastunc.bench import machine_info, parse_overrides
 
 TARGETS = {
-    "demo": {"psnr": 30.0, "depth_mae_m": 0.01, "train_seconds": 180.0},
+    "demo": {"psnr": 32.0, "depth_mae_m": 0.015, "train_seconds": 180.0},  # issue 13
     "redkitchen": {"psnr": 22.0, "depth_mae_m": 0.05, "train_seconds": 600.0},
 }
 

@@ -511,3 +511,60 @@ def test_exit_sample_trains_the_pixels_without_depth(tiny_scene, tmp_path):
             errs.append(float(((np.clip(r["rgb"][top], 0, 1) - f.rgb[top] / 255.0) ** 2).mean()))
         got[ex] = float(np.mean(errs))
     assert got[True] < 0.2 * got[False], got  # measured: 0.0096 vs 0.222
+
+
+def test_align_poses_moves_held_out_cameras_back_onto_a_consistent_field(tiny_scene, tmp_path):
+    """Held-out images rendered by the field itself at known poses (with an exposure of their own), the
+    cameras started 1.5° and 3 cm off: the test-time alignment brings them back much closer, leaves the
+    field as it was, and ``fastunc eval --align-steps`` reports the aligned scores beside the plain ones."""
+    from fastunc.fit import so3_exp
+    from fastunc.nerf_eval import align_poses
+
+    out = tmp_path / "run"
+    fit(tiny_cfg(tiny_scene, out, iters=60, appearance="none", pose_refine=False), progress=False)
+    model, grid, fcfg, _ = load_run(out)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    frames = load_scene(tiny_scene, split="test").frames
+    true = np.stack([f.c2w for f in frames])
+    gains = (0.8, 1.0, 1.15)
+    own = [dataclasses.replace(f, rgb=np.clip(255 * g * render_image(model, grid, fcfg.march, f.K, f.c2w, *f.hw)["rgb"],
+                                              0, 255).round().astype(np.uint8)) for f, g in zip(frames, gains)]
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(len(frames), 3))
+    w *= np.deg2rad(1.5) / np.linalg.norm(w, axis=1, keepdims=True)
+    tau = rng.normal(size=(len(frames), 3))
+    tau *= 0.03 / np.linalg.norm(tau, axis=1, keepdims=True)
+    start = true.copy()
+    start[:, :3, :3] = so3_exp(torch.from_numpy(w)).numpy() @ true[:, :3, :3]
+    start[:, :3, 3] += tau
+
+    def reprojection_px(P):
+        """Mean pixel distance between where each frame's surface points land at poses P and at the true poses."""
+        out = []
+        for f, c2w in zip(frames, P):
+            v, u = np.nonzero(f.valid)
+            z = f.depth[v, u]
+            x_cam = np.stack([(u + 0.5 - f.K[0, 2]) / f.K[0, 0] * z, (v + 0.5 - f.K[1, 2]) / f.K[1, 1] * z, z], 1)
+            x_w = x_cam @ f.c2w[:3, :3].T + f.c2w[:3, 3]
+            w2c = np.linalg.inv(c2w)
+            x_c = x_w @ w2c[:3, :3].T + w2c[:3, 3]
+            uv = x_c[:, :2] / x_c[:, 2:] * np.diag(f.K)[:2] + f.K[:2, 2] - 0.5
+            out.append(np.linalg.norm(uv - np.stack([u, v], 1), axis=1).mean())
+        return np.array(out)
+
+    aligned, moved = align_poses(model, grid, fcfg, own, start, steps=150, rays=1024, lr=2e-3, progress=False)
+    px0, px = reprojection_px(start), reprojection_px(aligned)
+    dR = aligned[:, :3, :3] @ true[:, :3, :3].transpose(0, 2, 1)
+    deg = np.rad2deg(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    # the image fixes the rotation and where the surface lands; 2 cm along the view of a 40 x 30 image barely
+    # moves a pixel, so the translation alone is not asked for
+    assert np.all(px < 0.35 * px0) and deg.mean() < 0.25 * 1.5, (px0, px, deg)
+    assert moved["loss_last"] < moved["loss_first"] and moved["mean_deg"] > 0.5
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(p.requires_grad for p in model.parameters())
+    with pytest.raises(ValueError, match="align_steps"):
+        EvalConfig(run=str(out), align_steps=-1)
+    res = evaluate(EvalConfig(run=str(out), split="test", align_steps=3, align_rays=256), progress=False)
+    a = res["aligned"]
+    assert a["steps"] == 3 and len(a["per_frame_psnr"]) == res["n_frames"] and np.isfinite(a["psnr_affine"])
+    assert np.isfinite(a["depth_mae_m"]) and a["moved"]["max_cm"] >= a["moved"]["mean_cm"] >= 0
