@@ -21,6 +21,12 @@ are fitted to its image, and the frames are rendered again there (``aligned``: P
 per-image affine fit, depth error, how far the cameras moved).  It uses the held-out images, so it is an
 oracle like ``psnr_affine``, never a headline: the gap it closes is what the held-out frames' own pose
 errors (and the field's world offset) cost, as against what the field renders wrong.
+
+With ``coverage`` the held-out pixels are split by what the training frames saw
+(:func:`fastunc.geometry.color_agreement`'s ``seen``: the pixel's measured surface point lands in some
+training frame on a valid depth within 5 cm, at the scene's poses), and the PSNR is pooled over each class —
+``seen``, ``unseen`` (measured surface no training frame saw) and ``no_depth`` (no measured depth) — with
+each class's share of the pixels: what a field can be asked to render against what it can only guess.
 """
 
 from __future__ import annotations
@@ -37,10 +43,11 @@ import torch
 
 from .fit import FrameColorAffine, FramePoseCorrection, RayData, load_run, nearest_appearance, preview_panel, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
+from .geometry import color_agreement
 from .metrics import affine_psnr, ause, psnr, spearman
 from .plots import plot_sparsification
 from .progress import progress_bar
-from .scene import load_spaced
+from .scene import load_scene, load_spaced
 from .unerf import render_image, render_rays
 
 log = logging.getLogger(__name__)
@@ -62,6 +69,7 @@ class EvalConfig:
     align_steps: int = 0  # test-time pose alignment steps (0 = off; module docstring)
     align_rays: int = 4096  # rays per alignment step, drawn over all held-out frames
     align_lr: float = 1e-3  # the poses' peak Adam learning rate (radians, metres; cosine decay to a tenth)
+    coverage: bool = False  # split the PSNR by pixels the training frames saw / did not / without depth
 
     def __post_init__(self):
         if self.appearance not in APPEARANCES:
@@ -72,6 +80,41 @@ class EvalConfig:
                                  f"got {getattr(self, name)}")
         if not self.align_lr > 0:
             raise ValueError(f"eval: align_lr must be > 0, got {self.align_lr}")
+
+
+COVERAGE_CLASSES = ("seen", "unseen", "no_depth")
+COVERAGE_DEPTH_TOL = 0.05  # m: a training frame sees a held-out pixel's surface point within this of its own depth
+
+
+def coverage_masks(frames, train_frames) -> list[dict[str, np.ndarray]]:
+    """Per held-out frame, ``{"seen", "unseen", "no_depth"}`` [H, W] bool masks (a partition of its pixels; see
+    the module docstring), from each frame's measured depth and the training frames' (scene poses)."""
+    others = [(t.rgb, t.depth, t.K, t.c2w) for t in train_frames]
+    out = []
+    for f in frames:
+        seen, _ = color_agreement(f.rgb, f.depth, f.K, f.c2w, others, max_depth_diff=COVERAGE_DEPTH_TOL, blur_px=0)
+        out.append({"seen": seen, "unseen": f.valid & ~seen, "no_depth": ~f.valid})
+    return out
+
+
+class _Pooled:
+    """Squared colour errors summed per coverage class over frames -> pooled PSNR and pixel shares."""
+
+    def __init__(self):
+        self.se = dict.fromkeys(COVERAGE_CLASSES, 0.0)
+        self.n = dict.fromkeys(COVERAGE_CLASSES, 0)
+
+    def add(self, rgb: np.ndarray, gt: np.ndarray, masks: dict) -> None:
+        e = ((np.clip(rgb, 0, 1).astype(np.float64) - gt) ** 2).mean(-1)
+        for k in COVERAGE_CLASSES:
+            self.se[k] += float(e[masks[k]].sum())
+            self.n[k] += int(masks[k].sum())
+
+    def result(self) -> dict:
+        total = max(1, sum(self.n.values()))
+        return {k: {"share": self.n[k] / total,
+                    "psnr": -10.0 * math.log10(max(self.se[k] / self.n[k], 1e-12)) if self.n[k] else float("nan")}
+                for k in COVERAGE_CLASSES}
 
 
 def align_poses(model, grid, fcfg, frames, c2w_M44: np.ndarray, *, steps: int, rays: int = 4096,
@@ -143,6 +186,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     scene_c2w = np.stack([f.c2w for f in frames])
     field_c2w = transfer_to_world(fcfg, ck, scene_c2w, "field")  # None: one world
     app = nearest_appearance(fcfg, ck, scene_c2w, "scene") if cfg.appearance == "nearest" else None
+    masks = pooled = None
+    if cfg.coverage:
+        train = load_scene(fcfg.scene, downscale=fcfg.downscale, names=list(ck["train_frames"])).frames
+        masks, pooled = coverage_masks(frames, train), _Pooled()
     rng = np.random.default_rng(cfg.seed)
     per = {k: [] for k in ("psnr", "psnr_neutral", "psnr_affine", "ause_color", "ause_color_random", "ause_depth", "ause_depth_random")}
     curves = {k: [] for k in ("color", "color_oracle", "depth", "depth_oracle")}
@@ -159,6 +206,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         if app is not None:  # the colour errors below, the headline PSNR and the preview are of this colour
             r["rgb"] = r["rgb"] @ app[0][i].T + app[1][i]
         per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
+        if pooled is not None:
+            pooled.add(r["rgb"], gt, masks[i])
         ce = ((r["rgb"] - gt) ** 2).mean(-1).ravel()
         cv = r["color_var"].ravel()
         a = ause(ce, cv, cfg.ause_steps)
@@ -192,17 +241,21 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         c2w_al, moved = align_poses(model, grid, fcfg, frames, start, steps=cfg.align_steps, rays=cfg.align_rays,
                                     lr=cfg.align_lr, seed=cfg.seed, progress=progress)
         al = {"psnr": [], "psnr_affine": [], "err": []}
+        al_pooled = _Pooled() if masks is not None else None
         for i, f in enumerate(frames):
             r = render_image(model, grid, fcfg.march, f.K, c2w_al[i], *f.hw, backend=fcfg.backend)
             gt = f.rgb.astype(np.float32) / 255.0
             al["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
             rgb = r["rgb"] if app is None else r["rgb"] @ app[0][i].T + app[1][i]
             al["psnr"].append(psnr(np.clip(rgb, 0, 1), gt))
+            if al_pooled is not None:
+                al_pooled.add(rgb, gt, masks[i])
             al["err"].append(np.abs(r["depth"] - f.depth)[f.valid])
         aligned = {"steps": cfg.align_steps, "rays": cfg.align_rays, "lr": cfg.align_lr,
                    "psnr": float(np.mean(al["psnr"])), "psnr_affine": float(np.mean(al["psnr_affine"])),
                    **_abs_stats(np.concatenate(al["err"]), "depth"), "moved": moved,
-                   "per_frame_psnr": [float(x) for x in al["psnr"]]}
+                   "per_frame_psnr": [float(x) for x in al["psnr"]],
+                   **({"coverage": al_pooled.result()} if al_pooled is not None else {})}
     abs_all = np.concatenate(abs_err)
     res = {
         "run": str(cfg.run), "split": cfg.split, "n_frames": len(frames),
@@ -222,6 +275,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "eval_seconds": seconds,
         "per_frame_psnr": [float(x) for x in per["psnr"]],
         "frames": [f.name for f in frames],
+        **({"coverage": pooled.result()} if pooled is not None else {}),
         **({"aligned": aligned} if aligned is not None else {}),
     }
     fr = np.arange(cfg.ause_steps) / cfg.ause_steps
@@ -260,7 +314,8 @@ def _abs_stats(err: np.ndarray, prefix: str) -> dict:
 
 def _cli(args) -> int:
     res = evaluate(EvalConfig(run=args.run, split=args.split, max_frames=args.max_frames, json=args.json,
-                              appearance=args.appearance, align_steps=args.align_steps))
+                              appearance=args.appearance, align_steps=args.align_steps,
+                              coverage=args.coverage))
     colour = (f" (nearest training cameras' colour; neutral {res['psnr_neutral']:.2f} dB)"
               if res["appearance"] == "nearest" else "")
     print(f"eval {res['split']} ({res['n_frames']} frames): PSNR {res['psnr']:.2f} dB{colour}, "
@@ -271,6 +326,10 @@ def _cli(args) -> int:
     print(f"  AUSE color {res['ause_color']:.3f} (random {res['ause_color_random']:.3f}), "
           f"depth {res['ause_depth']:.3f} (random {res['ause_depth_random']:.3f}); Spearman color "
           f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")
+    if "coverage" in res:
+        print("  PSNR by what the training frames saw (pooled): " + ", ".join(
+            f"{k.replace('_', ' ')} {v['psnr']:.2f} dB ({100 * v['share']:.0f} % of pixels)"
+            for k, v in res["coverage"].items()))
     if "aligned" in res:
         a, m = res["aligned"], res["aligned"]["moved"]
         print(f"  held-out cameras aligned to the field ({a['steps']} steps, {m['seconds']:.0f} s; moved "
@@ -295,4 +354,7 @@ def register_cli(sub) -> None:
                    help="also align each held-out camera to the frozen field by its own image for N steps (BARF's "
                    "test-time pose optimisation) and report the scores there: an oracle telling the held-out "
                    "frames' pose error from the field's (0 = off, the default; 300 is a start)")
+    p.add_argument("--coverage", action="store_true",
+                   help="also split the PSNR by pixels whose measured surface some training frame saw, none saw, "
+                   "or that have no measured depth (reads the run's training frames)")
     p.set_defaults(func=_cli)

@@ -564,7 +564,39 @@ def test_align_poses_moves_held_out_cameras_back_onto_a_consistent_field(tiny_sc
     assert all(p.requires_grad for p in model.parameters())
     with pytest.raises(ValueError, match="align_steps"):
         EvalConfig(run=str(out), align_steps=-1)
-    res = evaluate(EvalConfig(run=str(out), split="test", align_steps=3, align_rays=256), progress=False)
+    res = evaluate(EvalConfig(run=str(out), split="test", align_steps=3, align_rays=256, coverage=True), progress=False)
     a = res["aligned"]
     assert a["steps"] == 3 and len(a["per_frame_psnr"]) == res["n_frames"] and np.isfinite(a["psnr_affine"])
     assert np.isfinite(a["depth_mae_m"]) and a["moved"]["max_cm"] >= a["moved"]["mean_cm"] >= 0
+    for cov in (res["coverage"], a["coverage"]):
+        assert sum(v["share"] for v in cov.values()) == pytest.approx(1.0)
+        assert cov["seen"]["share"] > 0.5 and np.isfinite(cov["seen"]["psnr"])
+
+
+def test_coverage_masks_split_held_out_pixels_by_what_training_frames_saw(tiny_scene):
+    """A held-out frame that is a training frame is seen wherever it has depth; with no training frame nothing
+    is; a far-off depth (a surface no training frame measured) is unseen; pixels without depth are their own
+    class; the three always partition the image.  The pooled PSNR weighs pixels, not frames."""
+    from fastunc.nerf_eval import _Pooled, coverage_masks
+
+    train = load_scene(tiny_scene, split="train").frames
+    test = load_scene(tiny_scene, split="test").frames
+    f = dataclasses.replace(train[0], depth=train[0].depth.copy())
+    f.depth[:5] = 0.0  # a band without depth
+    f.depth[10:15] *= 3.0  # a surface beyond the room: no training frame measured it
+    m = coverage_masks([f, test[0]], train)[0]
+    assert np.array_equal(m["no_depth"], ~f.valid) and m["no_depth"][:5].all()
+    assert not m["seen"][10:15].any() and m["unseen"][10:15].all()
+    rest = np.ones(f.hw, bool)
+    rest[:5] = rest[10:15] = False
+    assert m["seen"][rest & f.valid].mean() > 0.99
+    assert np.array_equal(m["seen"] ^ m["unseen"] ^ m["no_depth"], np.ones(f.hw, bool))
+    none = coverage_masks([f], [])[0]
+    assert not none["seen"].any() and np.array_equal(none["unseen"], f.valid)
+    pooled = _Pooled()
+    gt = np.zeros(f.hw + (3,))
+    pred = gt + np.where(m["no_depth"], 0.1, 0.01)[..., None]
+    pooled.add(pred, gt, m)
+    r = pooled.result()
+    assert r["no_depth"]["psnr"] == pytest.approx(20.0) and r["seen"]["psnr"] == pytest.approx(40.0)
+    assert r["no_depth"]["share"] == pytest.approx(m["no_depth"].mean())
