@@ -41,7 +41,8 @@ import numpy as np
 
 import torch
 
-from .fit import FrameColorAffine, FramePoseCorrection, RayData, load_run, nearest_appearance, preview_panel, transfer_to_world
+from .fit import (FrameColorAffine, FramePoseCorrection, RayData, load_run, nearest_appearance, preview_panel,
+                  train_cameras, transfer_to_world)
 from .io import atomic_write_json, atomic_write_png
 from .geometry import color_agreement
 from .metrics import affine_psnr, ause, psnr, spearman
@@ -98,23 +99,35 @@ def coverage_masks(frames, train_frames) -> list[dict[str, np.ndarray]]:
 
 
 class _Pooled:
-    """Squared colour errors summed per coverage class over frames -> pooled PSNR and pixel shares."""
+    """Errors pooled per coverage class over frames -> PSNR, pixel shares and (where there is measured depth) the
+    depth MAE / p95 of the mean-depth render."""
 
     def __init__(self):
         self.se = dict.fromkeys(COVERAGE_CLASSES, 0.0)
         self.n = dict.fromkeys(COVERAGE_CLASSES, 0)
+        self.dz = {k: [] for k in COVERAGE_CLASSES}
 
-    def add(self, rgb: np.ndarray, gt: np.ndarray, masks: dict) -> None:
+    def add(self, rgb: np.ndarray, gt: np.ndarray, masks: dict, depth: np.ndarray | None = None,
+            depth_gt: np.ndarray | None = None) -> None:
+        """``rgb``, ``gt`` [H, W, 3] in [0, 1]; ``depth``, ``depth_gt`` [H, W] z-depth (m; 0 = none measured)."""
         e = ((np.clip(rgb, 0, 1).astype(np.float64) - gt) ** 2).mean(-1)
         for k in COVERAGE_CLASSES:
             self.se[k] += float(e[masks[k]].sum())
             self.n[k] += int(masks[k].sum())
+            if depth is not None:
+                m = masks[k] & (depth_gt > 0)
+                self.dz[k].append(np.abs(depth[m] - depth_gt[m]))
 
     def result(self) -> dict:
         total = max(1, sum(self.n.values()))
-        return {k: {"share": self.n[k] / total,
-                    "psnr": -10.0 * math.log10(max(self.se[k] / self.n[k], 1e-12)) if self.n[k] else float("nan")}
-                for k in COVERAGE_CLASSES}
+        out = {}
+        for k in COVERAGE_CLASSES:
+            out[k] = {"share": self.n[k] / total,
+                      "psnr": -10.0 * math.log10(max(self.se[k] / self.n[k], 1e-12)) if self.n[k] else float("nan")}
+            dz = np.concatenate(self.dz[k]) if self.dz[k] else np.zeros(0)
+            if dz.size:
+                out[k].update(depth_mae_m=float(dz.mean()), depth_p95_m=float(np.quantile(dz, 0.95)))
+        return out
 
 
 def align_poses(model, grid, fcfg, frames, c2w_M44: np.ndarray, *, steps: int, rays: int = 4096,
@@ -207,7 +220,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             r["rgb"] = r["rgb"] @ app[0][i].T + app[1][i]
         per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         if pooled is not None:
-            pooled.add(r["rgb"], gt, masks[i])
+            pooled.add(r["rgb"], gt, masks[i], r["depth"], f.depth)
         ce = ((r["rgb"] - gt) ** 2).mean(-1).ravel()
         cv = r["color_var"].ravel()
         a = ause(ce, cv, cfg.ause_steps)
@@ -249,7 +262,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             rgb = r["rgb"] if app is None else r["rgb"] @ app[0][i].T + app[1][i]
             al["psnr"].append(psnr(np.clip(rgb, 0, 1), gt))
             if al_pooled is not None:
-                al_pooled.add(rgb, gt, masks[i])
+                al_pooled.add(rgb, gt, masks[i], r["depth"], f.depth)
             al["err"].append(np.abs(r["depth"] - f.depth)[f.valid])
         aligned = {"steps": cfg.align_steps, "rays": cfg.align_rays, "lr": cfg.align_lr,
                    "psnr": float(np.mean(al["psnr"])), "psnr_affine": float(np.mean(al["psnr_affine"])),
@@ -275,6 +288,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "eval_seconds": seconds,
         "per_frame_psnr": [float(x) for x in per["psnr"]],
         "frames": [f.name for f in frames],
+        **_nearest_training_camera(fcfg, ck, scene_c2w),
         **({"coverage": pooled.result()} if pooled is not None else {}),
         **({"aligned": aligned} if aligned is not None else {}),
     }
@@ -303,6 +317,20 @@ def _outputs(cfg: EvalConfig) -> tuple[Path, Path, Path]:
     return j, j.with_name(f"{j.stem}_sparsification.png"), j.with_name(f"{j.stem}_first_frame.png")
 
 
+def _nearest_training_camera(fcfg, ck, c2w_M44: np.ndarray) -> dict:
+    """Per held-out camera [M, 4, 4] (scene poses), the nearest training camera's (:func:`fastunc.poses.nearest_poses`)
+    centre distance (cm) and optical-axis angle (degrees): how far each view is from what the field was fitted to."""
+    from .poses import nearest_poses
+
+    _, own, _ = train_cameras(fcfg, ck)
+    cm, deg = [], []
+    for c in np.asarray(c2w_M44):
+        j = nearest_poses(own, c, 1)[0]
+        cm.append(float(100 * np.linalg.norm(own[j, :3, 3] - c[:3, 3])))
+        deg.append(float(np.degrees(np.arccos(np.clip(own[j, :3, 2] @ c[:3, 2], -1.0, 1.0)))))
+    return {"per_frame_nearest_train_cm": cm, "per_frame_nearest_train_deg": deg}
+
+
 def _abs_stats(err: np.ndarray, prefix: str) -> dict:
     """MAE, RMSE, median and 95th percentile (m) of absolute depth errors [N], keyed ``{prefix}_mae_m`` ..."""
     keys = [f"{prefix}_{k}_m" for k in ("mae", "rmse", "median", "p95")]
@@ -328,7 +356,8 @@ def _cli(args) -> int:
           f"{res['spearman_color']:.2f}, depth {res['spearman_depth']:.2f} -> {res['json']}")
     if "coverage" in res:
         print("  PSNR by what the training frames saw (pooled): " + ", ".join(
-            f"{k.replace('_', ' ')} {v['psnr']:.2f} dB ({100 * v['share']:.0f} % of pixels)"
+            f"{k.replace('_', ' ')} {v['psnr']:.2f} dB ({100 * v['share']:.0f} % of pixels"
+            + (f"; depth MAE {100 * v['depth_mae_m']:.2f} cm, p95 {100 * v['depth_p95_m']:.1f})" if "depth_mae_m" in v else ")")
             for k, v in res["coverage"].items()))
     if "aligned" in res:
         a, m = res["aligned"], res["aligned"]["moved"]

@@ -568,6 +568,12 @@ def test_align_poses_moves_held_out_cameras_back_onto_a_consistent_field(tiny_sc
     a = res["aligned"]
     assert a["steps"] == 3 and len(a["per_frame_psnr"]) == res["n_frames"] and np.isfinite(a["psnr_affine"])
     assert np.isfinite(a["depth_mae_m"]) and a["moved"]["max_cm"] >= a["moved"]["mean_cm"] >= 0
+    # each held-out frame's nearest training camera, centre cm + axis degrees (10° weigh as 10 cm) minimal
+    train_c2w = np.stack([f.c2w for f in load_scene(tiny_scene, split="train").frames])
+    for i, f in enumerate(frames):
+        score = 100 * np.linalg.norm(train_c2w[:, :3, 3] - f.c2w[:3, 3], axis=1) + np.degrees(
+            np.arccos(np.clip(train_c2w[:, :3, 2] @ f.c2w[:3, 2], -1, 1)))
+        assert res["per_frame_nearest_train_cm"][i] + res["per_frame_nearest_train_deg"][i] == pytest.approx(score.min())
     for cov in (res["coverage"], a["coverage"]):
         assert sum(v["share"] for v in cov.values()) == pytest.approx(1.0)
         assert cov["seen"]["share"] > 0.5 and np.isfinite(cov["seen"]["psnr"])
@@ -596,7 +602,10 @@ def test_coverage_masks_split_held_out_pixels_by_what_training_frames_saw(tiny_s
     pooled = _Pooled()
     gt = np.zeros(f.hw + (3,))
     pred = gt + np.where(m["no_depth"], 0.1, 0.01)[..., None]
-    pooled.add(pred, gt, m)
+    depth = f.depth + np.where(m["unseen"], 0.5, 0.02)
+    pooled.add(pred, gt, m, depth, f.depth)
     r = pooled.result()
     assert r["no_depth"]["psnr"] == pytest.approx(20.0) and r["seen"]["psnr"] == pytest.approx(40.0)
+    assert r["seen"]["depth_mae_m"] == pytest.approx(0.02) and r["unseen"]["depth_p95_m"] == pytest.approx(0.5)
+    assert "depth_mae_m" not in r["no_depth"]
     assert r["no_depth"]["share"] == pytest.approx(m["no_depth"].mean())
