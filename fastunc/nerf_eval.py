@@ -75,10 +75,10 @@ class EvalConfig:
     def __post_init__(self):
         if self.appearance not in APPEARANCES:
             raise ValueError(f"eval: appearance must be one of {APPEARANCES}, got {self.appearance!r}")
-        for name in ("align_steps", "align_rays"):
-            if getattr(self, name) < (0 if name == "align_steps" else 1):
-                raise ValueError(f"eval: {name} must be >= {0 if name == 'align_steps' else 1}, "
-                                 f"got {getattr(self, name)}")
+        if self.align_steps < 0:
+            raise ValueError(f"eval: align_steps must be >= 0, got {self.align_steps}")
+        if self.align_rays < 1:
+            raise ValueError(f"eval: align_rays must be >= 1, got {self.align_rays}")
         if not self.align_lr > 0:
             raise ValueError(f"eval: align_lr must be > 0, got {self.align_lr}")
 
@@ -107,16 +107,14 @@ class _Pooled:
         self.n = dict.fromkeys(COVERAGE_CLASSES, 0)
         self.dz = {k: [] for k in COVERAGE_CLASSES}
 
-    def add(self, rgb: np.ndarray, gt: np.ndarray, masks: dict, depth: np.ndarray | None = None,
-            depth_gt: np.ndarray | None = None) -> None:
+    def add(self, rgb: np.ndarray, gt: np.ndarray, masks: dict, depth: np.ndarray, depth_gt: np.ndarray) -> None:
         """``rgb``, ``gt`` [H, W, 3] in [0, 1]; ``depth``, ``depth_gt`` [H, W] z-depth (m; 0 = none measured)."""
         e = ((np.clip(rgb, 0, 1).astype(np.float64) - gt) ** 2).mean(-1)
         for k in COVERAGE_CLASSES:
             self.se[k] += float(e[masks[k]].sum())
             self.n[k] += int(masks[k].sum())
-            if depth is not None:
-                m = masks[k] & (depth_gt > 0)
-                self.dz[k].append(np.abs(depth[m] - depth_gt[m]))
+            m = masks[k] & (depth_gt > 0)
+            self.dz[k].append(np.abs(depth[m] - depth_gt[m]))
 
     def result(self) -> dict:
         total = max(1, sum(self.n.values()))
@@ -216,8 +214,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         gt = f.rgb.astype(np.float32) / 255.0
         per["psnr_neutral"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         per["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
-        if app is not None:  # the colour errors below, the headline PSNR and the preview are of this colour
-            r["rgb"] = r["rgb"] @ app[0][i].T + app[1][i]
+        r["rgb"] = _coloured(r["rgb"], app, i)  # the colour errors below, the headline PSNR and the preview are of it
         per["psnr"].append(psnr(np.clip(r["rgb"], 0, 1), gt))
         if pooled is not None:
             pooled.add(r["rgb"], gt, masks[i], r["depth"], f.depth)
@@ -259,7 +256,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             r = render_image(model, grid, fcfg.march, f.K, c2w_al[i], *f.hw, backend=fcfg.backend)
             gt = f.rgb.astype(np.float32) / 255.0
             al["psnr_affine"].append(affine_psnr(np.clip(r["rgb"], 0, 1), gt))
-            rgb = r["rgb"] if app is None else r["rgb"] @ app[0][i].T + app[1][i]
+            rgb = _coloured(r["rgb"], app, i)
             al["psnr"].append(psnr(np.clip(rgb, 0, 1), gt))
             if al_pooled is not None:
                 al_pooled.add(rgb, gt, masks[i], r["depth"], f.depth)
@@ -317,17 +314,24 @@ def _outputs(cfg: EvalConfig) -> tuple[Path, Path, Path]:
     return j, j.with_name(f"{j.stem}_sparsification.png"), j.with_name(f"{j.stem}_first_frame.png")
 
 
+def _coloured(rgb: np.ndarray, app, i: int) -> np.ndarray:
+    """Render colour [H, W, 3] of held-out frame ``i`` in its nearest training cameras' appearance (``app``, from
+    :func:`fastunc.fit.nearest_appearance`; ``None`` = neutral: unchanged)."""
+    return rgb if app is None else rgb @ app[0][i].T + app[1][i]
+
+
 def _nearest_training_camera(fcfg, ck, c2w_M44: np.ndarray) -> dict:
     """Per held-out camera [M, 4, 4] (scene poses), the nearest training camera's (:func:`fastunc.poses.nearest_poses`)
     centre distance (cm) and optical-axis angle (degrees): how far each view is from what the field was fitted to."""
-    from .poses import nearest_poses
+    from .poses import nearest_poses, pose_distances
 
     _, own, _ = train_cameras(fcfg, ck)
     cm, deg = [], []
     for c in np.asarray(c2w_M44):
         j = nearest_poses(own, c, 1)[0]
-        cm.append(float(100 * np.linalg.norm(own[j, :3, 3] - c[:3, 3])))
-        deg.append(float(np.degrees(np.arccos(np.clip(own[j, :3, 2] @ c[:3, 2], -1.0, 1.0)))))
+        dist, ang = pose_distances(own[j : j + 1], c)
+        cm.append(float(100 * dist[0]))
+        deg.append(float(ang[0]))
     return {"per_frame_nearest_train_cm": cm, "per_frame_nearest_train_deg": deg}
 
 

@@ -198,14 +198,21 @@ def read_pose_matrix(path, *, tol: float = ROTATION_TOL) -> np.ndarray:
     return check_pose(T, what=str(path), tol=tol)
 
 
-def nearest_poses(poses_N44, c2w, n: int, deg_per_m: float = 100.0) -> np.ndarray:
-    """Indices of the ``n`` cameras of ``poses_N44`` [N, 4, 4] nearest to ``c2w`` [4, 4] (camera-to-world),
-    nearest first: camera-centre distance (m) plus the angle between the optical axes (degrees) divided
-    by ``deg_per_m`` (100: 10° weigh as 10 cm)."""
+def pose_distances(poses_N44, c2w) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-centre distances (m) [N] and optical-axis angles (degrees) [N] from each camera of ``poses_N44``
+    [N, 4, 4] to ``c2w`` [4, 4] (camera-to-world)."""
     T = np.asarray(poses_N44, np.float64)
     c2w = np.asarray(c2w, np.float64)
     dist = np.linalg.norm(T[:, :3, 3] - c2w[:3, 3], axis=1)
     ang = np.degrees(np.arccos(np.clip(T[:, :3, 2] @ c2w[:3, 2], -1.0, 1.0)))
+    return dist, ang
+
+
+def nearest_poses(poses_N44, c2w, n: int, deg_per_m: float = 100.0) -> np.ndarray:
+    """Indices of the ``n`` cameras of ``poses_N44`` [N, 4, 4] nearest to ``c2w`` [4, 4] (camera-to-world),
+    nearest first: camera-centre distance (m) plus the angle between the optical axes (degrees) divided
+    by ``deg_per_m`` (100: 10° weigh as 10 cm; :func:`pose_distances`)."""
+    dist, ang = pose_distances(poses_N44, c2w)
     return np.argsort(dist + ang / deg_per_m, kind="stable")[:n]
 
 
