@@ -41,4 +41,13 @@ _keep_freed_buffers()
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "Localizer", "PoseEstimate"]
+
+
+def __getattr__(name: str):
+    """``from fastunc import Localizer`` without importing torch for ``fastunc --help``."""
+    if name in ("Localizer", "PoseEstimate"):
+        from . import localize
+
+        return getattr(localize, name)
+    raise AttributeError(f"module 'fastunc' has no attribute {name!r}")

@@ -1,4 +1,5 @@
-"""Image and uncertainty metrics: PSNR, sparsification curves, AUSE, Spearman correlation.
+"""Image and uncertainty metrics: PSNR, sparsification curves, AUSE, Spearman correlation, and the
+failure-detection metrics of a localizer's confidence (AUROC, precision against coverage).
 
 AUSE (area under the sparsification error) follows Bayes' Rays / CF-NeRF: remove the pixels
 with the highest predicted uncertainty in steps of fraction ``f``; the RMSE of what remains,
@@ -11,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["psnr", "affine_psnr", "sparsification_curve", "ause", "spearman"]
+__all__ = ["psnr", "affine_psnr", "sparsification_curve", "ause", "spearman", "auroc", "precision_coverage",
+           "COVERAGES"]
 
 
 def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -88,3 +90,46 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     rb -= rb.mean()
     den = np.sqrt((ra * ra).sum() * (rb * rb).sum())
     return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve: the probability that a random positive scores above a random
+    negative (ties count one half; Mann–Whitney U / (n₊ n₋)); NaN without both classes.
+
+    Args:
+        score: [N] higher = more likely positive (e.g. ``1 − confidence`` for failures).
+        positive: [N] bool labels.
+    """
+    s = np.asarray(score, np.float64).ravel()
+    y = np.asarray(positive, bool).ravel()
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = _ranks(s) + 1.0
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+#: Coverages at which :func:`precision_coverage` reports the precision.
+COVERAGES = (0.25, 0.5, 0.75, 1.0)
+
+
+def precision_coverage(confidence: np.ndarray, success: np.ndarray, coverages=COVERAGES) -> dict:
+    """Precision of the most confident queries against the share kept (the Map-free benchmark's curve).
+
+    Queries are sorted by ``confidence`` (descending; ties keep input order); keeping the first
+    ``k`` of ``N`` is coverage ``k / N`` and its precision is their share of ``success``.
+
+    Returns:
+        ``{"precision_at": {"25": p, ...} (%), "auc": mean precision over k = 1..N (%), "coverage":
+        [N] k/N, "precision": [N] (%)}``; NaNs for no queries.
+    """
+    c = np.asarray(confidence, np.float64).ravel()
+    ok = np.asarray(success, bool).ravel()
+    n = len(c)
+    if n == 0:
+        return {"precision_at": {f"{100 * q:g}": float("nan") for q in coverages}, "auc": float("nan"),
+                "coverage": np.zeros(0), "precision": np.zeros(0)}
+    order = np.argsort(-c, kind="stable")
+    prec = 100.0 * np.cumsum(ok[order]) / np.arange(1, n + 1)
+    at = {f"{100 * q:g}": float(prec[max(1, int(np.ceil(q * n))) - 1]) for q in coverages}
+    return {"precision_at": at, "auc": float(prec.mean()), "coverage": np.arange(1, n + 1) / n, "precision": prec}

@@ -27,7 +27,7 @@ from .io import atomic_write_bytes
 logging.getLogger("fontTools").setLevel(logging.WARNING)
 
 __all__ = ["STYLE", "COLORS", "new_figure", "save_figure", "plot_cdf", "plot_sparsification",
-           "plot_learning_curve", "plot_trajectory", "styled"]
+           "plot_learning_curve", "plot_trajectory", "plot_reliability", "styled"]
 
 #: Okabe–Ito colours (distinguishable with the common colour-vision deficiencies), in cycle order.
 COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
@@ -138,6 +138,51 @@ def plot_cdf(path: str | Path, curves: Mapping[str, tuple[np.ndarray, np.ndarray
                title=f"CDF of {name.split(' (')[0]}")
     if curves:
         ax_t.legend(loc="lower right")
+    return save_figure(fig, path)
+
+
+@styled
+def plot_reliability(path: str | Path, confidence, success, bounds: Mapping[str, float] | None = None, *,
+                     bins: int = 10) -> Path:
+    """Is a localizer's confidence a probability, and do its error bounds hold their share?
+
+    Left: reliability diagram — queries binned by confidence (``bins`` equal-width bins), each bin's
+    share of successes against its mean confidence (marker area ∝ count; the diagonal is perfect
+    calibration). Right: the share of errors inside the predicted 68 % / 95 % radii (translation,
+    rotation) against the nominal share.
+
+    Args:
+        confidence: [N] in [0, 1].
+        success: [N] bool (within 5 cm / 5°).
+        bounds: ``{"t68", "t95", "r68", "r95"}`` shares in % (:func:`fastunc.pose_calibration.bound_coverage`).
+    """
+    c = np.asarray(confidence, np.float64).ravel()
+    y = np.asarray(success, bool).ravel()
+    if c.shape != y.shape:
+        raise ValueError(f"plot_reliability: {c.size} confidences but {y.size} success flags")
+    fig, (ax_c, ax_b) = new_figure(2)
+    idx = np.minimum((np.nan_to_num(c) * bins).astype(int), bins - 1)
+    xs, ys, ns = [], [], []
+    for b in range(bins):
+        m = idx == b
+        if m.any():
+            xs.append(c[m].mean())
+            ys.append(100.0 * y[m].mean())
+            ns.append(int(m.sum()))
+    ax_c.plot([0, 1], [0, 100], color=GREY, lw=1.0, ls="--", label="calibrated")
+    if xs:
+        ax_c.plot(xs, ys, color=COLORS[0], marker="", lw=1.2)
+        ax_c.scatter(xs, ys, s=12 + 200 * np.asarray(ns) / max(ns), color=COLORS[0], zorder=3, label="queries")
+    ax_c.set(xlim=(0, 1), ylim=(0, 100), xlabel="predicted confidence", ylabel="within 5 cm, 5° (%)",
+             title="confidence reliability")
+    ax_c.legend(loc="upper left")
+    ax_b.plot([50, 100], [50, 100], color=GREY, lw=1.0, ls="--", label="nominal")
+    for i, (name, keys) in enumerate((("translation", ("t68", "t95")), ("rotation", ("r68", "r95")))):
+        if bounds and all(k in bounds for k in keys):
+            ax_b.plot([68, 95], [bounds[keys[0]], bounds[keys[1]]], marker="o", color=COLORS[i + 1], label=name)
+    ax_b.set(xlim=(50, 100), ylim=(0, 100), xlabel="predicted bound (%)", ylabel="errors inside (%)",
+             title="error bounds")
+    ax_b.legend(loc="lower right")
     return save_figure(fig, path)
 
 

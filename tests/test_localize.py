@@ -12,13 +12,8 @@ from fastunc import cli
 from fastunc import localize as loc
 from fastunc.demo_scene import make_demo_scene
 from fastunc.geometry import look_at, pose_errors, project, transform_points
-from fastunc.localize import (
-    LocalizeConfig,
-    ransac_kabsch,
-    ransac_pnp,
-    select_correspondences,
-    summarize_errors,
-)
+from fastunc.localize import LocalizeConfig, summarize_errors
+from fastunc.pose_solvers import ransac_kabsch, ransac_pnp, select_correspondences
 from fastunc.pipeline import PipelineConfig, stage_configs
 from fastunc.scr_train import frame_targets
 
@@ -227,7 +222,7 @@ def test_rgbd_localizes_exactly_with_true_coordinates(demo_run, monkeypatch, tmp
     monkeypatch.setattr(loc, "predict_frame", oracle)
     for solver in ("kabsch", "pnp"):
         cfg = LocalizeConfig(run=str(run), scene=str(scene), out=str(tmp_path / solver), solver=solver, mode="all",
-                             reproj_px=1.0, inlier_m=0.01, plots=False, threads=1)
+                             reproj_px=1.0, inlier_m=0.01, plots=False, threads=1, calibrate=False)
         rep = loc.run_localize(cfg, frames=frames)
         s = rep["summary"]
         assert s["n_failed"] == 0 and s["median_t_cm"] < 0.5 and s["median_r_deg"] < 0.5, (solver, s)
