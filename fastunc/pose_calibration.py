@@ -153,6 +153,8 @@ class PoseCalibration:
             return 0.0
         if not self.weights:  # uncalibrated: both raw 68 % radii inside the thresholds, as a soft step
             return float(_sigmoid(4.0 * lever_score(rec, "covariance")))
+        if not any(self.weights[:-1]):  # a constant: the calibration queries' success rate
+            return float(_sigmoid(self.weights[-1]))
         x = _features(rec, self.lever, self.scales, self.use_spread)
         if not np.all(np.isfinite(x)):
             return 0.0 if np.any(x == -np.inf) else float("nan")
@@ -200,8 +202,13 @@ def fit_calibration(records: list[dict], lever: str = "combined", sources: dict 
     loc = [r for r in records if r["ok"] and math.isfinite(r["t68_raw_m"]) and math.isfinite(r["r68_raw_deg"])]
     fails = int((~successes(records)).sum())
     if len(loc) < 2:
-        log.warning("pose calibration: %d localized calibration queries; left uncalibrated", len(loc))
-        return PoseCalibration(lever=lever, n_queries=len(records), n_failures=fails, sources=sources or {})
+        # the bounds cannot be scaled; the confidence is the smoothed success rate of the calibration queries
+        # (for a map that localizes none of them: about 0, not the raw covariance's say)
+        log.warning("pose calibration: %d localized calibration queries; bounds left uncalibrated", len(loc))
+        n_f = 4 if lever == "combined" else 1
+        w = [0.0] * n_f + [math.log((len(records) - fails + 1) / (fails + 1))] if records else []
+        return PoseCalibration(lever=lever, weights=w, mean=[0.0] * n_f, std=[1.0] * n_f,
+                               n_queries=len(records), n_failures=fails, sources=sources or {})
     t = np.array([r["t_err_m"] for r in loc])
     rr = np.array([r["r_err_deg"] for r in loc])
     scales = {}

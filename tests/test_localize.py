@@ -229,3 +229,124 @@ def test_rgbd_localizes_exactly_with_true_coordinates(demo_run, monkeypatch, tmp
         n_valid = [int(np.isfinite(t[:, 2:]).all(-1).sum()) for t in truth.values()]  # 6x8 cells, 2 columns gone
         expected = np.mean(n_valid) if solver == "kabsch" else 48
         assert s["mean_correspondences"] == expected
+
+
+# ----------------------------------------------------------------------------------------------
+# image queries: no pose, no depth, any size; the API; bad queries
+
+
+def _oracle_in_order(monkeypatch, frames):
+    """Replace the net by the true scene coordinates of ``frames``' output cells, query after query."""
+    truth = [frame_targets(fr, np.zeros(3)).coords[4::8, 4::8].astype(np.float32) for fr in frames]
+    calls = iter(range(10 ** 6))
+    from fastunc.scr_train import predict_frame as net_pred
+
+    def oracle(net, rgb, center):
+        pred = net_pred(net, rgb, center)
+        assert rgb.shape[:2] == (48, 64)  # scaled back to the net's focal length
+        pred["coords"] = truth[next(calls) % len(truth)]
+        return pred
+
+    monkeypatch.setattr(loc, "predict_frame", oracle)
+
+
+def test_image_folder_without_pose_or_depth_localizes(demo_run, monkeypatch, tmp_path, capsys):
+    """The test frames as bare 2x-size colour images (no pose, no depth, no intrinsics): localized by the CLI
+    and the API to their hidden ground truth; errors appear only for the one image given a pose file."""
+    scene, run = demo_run
+    frames = loc.query_frames(LocalizeConfig(run=str(run), scene=str(scene)), loc.load_checkpoint(run)[1])
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i, fr in enumerate(frames):
+        big = cv2.resize(fr.rgb, (128, 96), interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(photos / f"shot{i}.jpg" if i % 2 else photos / f"shot{i}.png"), big[..., ::-1],
+                    [cv2.IMWRITE_JPEG_QUALITY, 100])
+    _oracle_in_order(monkeypatch, frames)
+    out = tmp_path / "out"
+    assert cli.main(["localize", str(run), str(photos), "--out", str(out), "--no-calibration", "--threads", "1",
+                     "--reproj-px", "1"]) == 0
+    qs = json.loads((out / "queries.json").read_text())
+    assert [q["name"] for q in qs] == [f"shot{i}" for i in range(4)]
+    for q, fr in zip(qs, frames):
+        assert q["ok"] and 0.0 <= q["confidence"] <= 1.0 and q["t95_m"] >= q["t68_m"] > 0
+        r_err, t_err = pose_errors(np.array(q["c2w"]), fr.c2w)
+        assert t_err < 0.005 and r_err < 0.5, (q["name"], t_err, r_err)
+        assert "t_err_m" not in q
+    rep = json.loads((out / "report.json").read_text())
+    assert "median_t_cm" not in rep["summary"] and rep["uncertainty"] is None and not (out / "errors.tsv").exists()
+    assert (out / "queries.tsv").read_text().count("\n") == 5 and (out / "poses.txt").is_file()
+    # the API, from a path and from an array; and a pose file beside one image makes it a ground-truth query
+    lz = loc.Localizer.load(run, calibrate=False, reproj_px=1.0, threads=1)
+    from fastunc import Localizer
+
+    assert Localizer is loc.Localizer
+    est = lz.localize(str(photos / "shot0.png"))
+    assert est.ok and est.inliers >= 10 and pose_errors(est.c2w, frames[0].c2w)[1] < 0.005
+    np.savetxt(photos / "shot1.pose.txt", frames[1].c2w)
+    _oracle_in_order(monkeypatch, frames)
+    assert cli.main(["localize", str(run), str(photos / "shot*"), "--out", str(tmp_path / "out2"),
+                     "--no-calibration", "--threads", "1", "--reproj-px", "1", "--no-plots"]) == 0
+    rep = json.loads((tmp_path / "out2" / "report.json").read_text())
+    assert rep["summary"]["n_with_ground_truth"] == 1 and rep["summary"]["median_t_cm"] < 0.5
+
+
+def test_bad_queries_give_one_line_errors_and_no_outputs(demo_run, tmp_path, capsys):
+    scene, run = demo_run
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "broken.png").write_bytes(b"not a png at all")
+    out = tmp_path / "out"
+    args = ["--out", str(out), "--no-calibration", "--threads", "1"]
+    assert cli.main(["localize", str(run), str(photos / "broken.png"), *args]) == 2
+    assert "broken.png" in capsys.readouterr().err and not out.exists()
+    good = photos / "grey.png"
+    cv2.imwrite(str(good), np.full((48, 64, 3), 128, np.uint8))
+    K = tmp_path / "K.txt"
+    K.write_text("262.5 262.5 320 240\n")  # the intrinsics of a 640x480 image
+    assert cli.main(["localize", str(run), str(good), "--intrinsics", str(K), *args]) == 2
+    err = capsys.readouterr().err
+    assert "outside the 64x48 image" in err and "grey.png" in err and not out.exists()
+    K.write_text("262.5 262.5 32\n")
+    assert cli.main(["localize", str(run), str(good), "--intrinsics", str(K), *args]) == 2
+    assert "K.txt" in capsys.readouterr().err
+    cv2.imwrite(str(photos / "grey.depth.png"), np.full((24, 32), 1500, np.uint16))
+    assert cli.main(["localize", str(run), str(good), "--rgbd", *args]) == 2
+    assert "depth is 32x24, the colour image 64x48" in capsys.readouterr().err
+    assert cli.main(["localize", str(run), str(tmp_path / "nothing*.png"), *args]) == 2
+    assert "no image matches" in capsys.readouterr().err
+    lz = loc.Localizer.load(run, calibrate=False, threads=1)
+    with pytest.raises(ValueError, match="another aspect"):
+        lz.localize(np.zeros((64, 64, 3), np.uint8))
+
+
+def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_run, tmp_path):
+    """A textureless image against a calibrated map: not localized, or localized with a confidence the
+    calibration queries (held-out training frames, all failures for this 3-step net) keep low. The
+    calibration queries are the training split's frames that `every` left out: none is a query."""
+    scene, run = demo_run
+    lz = loc.Localizer.load(run, threads=1)
+    cal = lz.calibration
+    from fastunc.scene import split_names
+
+    train, test = split_names(scene, "train"), split_names(scene, "test")
+    assert cal.n_queries == 6 and set(cal.sources["real"]) == set(train) - set(train[::4])
+    assert not set(cal.sources["real"]) & set(test) and (run / "calibration-pnp.json").is_file()
+    est = lz.localize(np.full((48, 64, 3), 128, np.uint8))
+    assert (not est.ok and est.confidence == 0.0) or est.confidence < 0.2, est
+    # the cache is reused (same step and settings) and refitted when a setting changes
+    again = loc.Localizer.load(run, threads=1)
+    assert again.calibration.to_dict() == cal.to_dict()
+    rep = loc.run_localize(LocalizeConfig(run=str(run), scene=str(scene), out=str(tmp_path / "o"), threads=1))
+    assert rep["calibration"]["queries_also_calibration"] == [] and rep["uncertainty"]["n_queries"] == 4
+    assert (tmp_path / "o" / "reliability.png").is_file()
+
+
+def test_read_intrinsics_formats(tmp_path):
+    p = tmp_path / "k.txt"
+    p.write_text("# fx fy cx cy\n500 510 320 240\n")
+    np.testing.assert_allclose(loc.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    p.write_text("500 0 320\n0 510 240\n0 0 1\n")
+    np.testing.assert_allclose(loc.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    p.write_text("500 five 320 240\n")
+    with pytest.raises(ValueError, match="k.txt:1"):
+        loc.read_intrinsics(p)
