@@ -74,7 +74,8 @@ from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_j
 from .viewer import view_hint
 
 __all__ = ["PipelineConfig", "STAGES", "STAGE_FUNCS", "DEMO_SETTINGS", "run_pipeline", "run_demo",
-           "prepare_run", "run_stage", "ensure_demo_scene", "result_table", "register_cli"]
+           "prepare_run", "run_stage", "ensure_demo_scene", "result_table", "uncertainty_table", "localize_hint",
+           "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -534,6 +535,30 @@ def result_table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def uncertainty_table(report: dict) -> str:
+    """How far each net's poses can be trusted (fastunc.pose_calibration): failure-detection AUROC (and the
+    inlier count's), precision at 50 % coverage and its area, and the share of errors inside the 68 / 95 %
+    bounds; empty for reports without it."""
+    rows = [r for r in report["results"] if r.get("uncertainty")]
+    if not rows:
+        return ""
+    lines = ["| model | failure AUROC (inlier count) | precision at 50 % | precision–coverage area | "
+             "in t68 / t95 | in r95 | mean confidence |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for row in rows:
+        u = row["uncertainty"]
+        b = u["bounds"]
+        inl = u["levers"].get("inliers", {}).get("auroc_raw", math.nan)
+        lines.append(f"| {row['model']} | {u['auroc']:.3f} ({inl:.3f}) | {u['precision_at']['50']:.1f} % | "
+                     f"{u['auc']:.1f} % | {b['t68']:.0f} / {b['t95']:.0f} % | {b['r95']:.0f} % | "
+                     f"{row['summary'].get('mean_confidence', math.nan):.2f} |")
+    return "\n".join(lines)
+
+
+def localize_hint(run) -> str:
+    """The one command that localizes a user's own photos against a pipeline run's map."""
+    return f"localize your own photos against this map: fastunc localize {run} PHOTO.jpg [MORE.jpg | FOLDER | 'GLOB']"
+
+
 def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     """``RUN/report.{md,json}`` and ``RUN/figures/`` from the stage markers and outputs."""
     from .plots import plot_cdf
@@ -548,7 +573,8 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     data = {"real": f"{scr_m['n_real']} real frames ({base_steps} steps)",
             "control": f"the same real frames (+{(markers['control'].get('summary') or {}).get('steps')} steps)",
             "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
-    results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"]} for n in names]
+    results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"],
+                "uncertainty": loc[n].get("uncertainty")} for n in names]
     figs = run / "figures"
     curves = {r["model"]: (np.array([f["t_err_m"] for f in loc[r["net"]]["frames"]], float),
                            np.array([f["r_err_deg"] for f in loc[r["net"]]["frames"]], float)) for r in results}
@@ -652,6 +678,9 @@ def _report_md(r: dict) -> str:
            "frames alone: the gap between it and the last row is what the selected views bring; the gap "
            "between the first two rows is what the extra steps bring.", "", *_comparison_lines(r), ""]
           if any(x["net"] == "control" for x in r["results"]) else []),
+        *(["How far to trust each net's poses (calibrated on held-out training frames and the rendered views "
+           "selection did not pick, never on the test queries; a failure is an error over 5 cm or 5°; "
+           "`localize/NET/report.md` has every lever):", "", uncertainty_table(r), ""] if uncertainty_table(r) else []),
         "![error CDFs](figures/cdf.png)",
         "",
         *(["Learning curves (test-split localization during training; the finetuning arms continue from "
@@ -761,6 +790,7 @@ def _pipeline_cli(args) -> int:
     print(result_table(report))
     print(f"report: {Path(cfg.out) / 'report.md'}")
     print(view_hint(cfg.out))
+    print(localize_hint(cfg.out))
     return 0
 
 
@@ -773,6 +803,7 @@ def _demo_cli(args) -> int:
     print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
           f"report: {Path(args.out) / 'report.md'}")
     print(view_hint(args.out))
+    print(localize_hint(args.out))
     return 0
 
 

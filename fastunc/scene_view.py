@@ -136,13 +136,17 @@ class Candidates:
 @dataclass
 class QueryEstimates:
     """One localized net's output for the queries: ``ok`` [Q] bool, ``c2w`` [Q, 4, 4] (NaN where not
-    localized), ``t_err_m`` [Q], ``r_err_deg`` [Q] (``inf`` where not localized)."""
+    localized), ``t_err_m`` [Q], ``r_err_deg`` [Q] (``inf`` where not localized), ``confidence`` [Q]
+    (0 where not localized) and ``t95_m`` [Q], the radius that should hold 95 % of translation errors
+    (NaN where not localized or for reports written before fastunc had pose uncertainty)."""
 
     label: str
     ok: np.ndarray
     c2w: np.ndarray
     t_err_m: np.ndarray
     r_err_deg: np.ndarray
+    confidence: np.ndarray
+    t95_m: np.ndarray
 
 
 @dataclass
@@ -385,7 +389,9 @@ def load_queries(pipeline_run, downscale: int = 1) -> Queries | None:
         q.nets[net] = QueryEstimates(
             label=NETS[net][1], ok=np.array([bool(r.get("ok")) for r in rows]) & np.isfinite(est[:, 0, 0]), c2w=est,
             t_err_m=np.array([float(r.get("t_err_m", math.inf)) for r in rows]),
-            r_err_deg=np.array([float(r.get("r_err_deg", math.inf)) for r in rows]))
+            r_err_deg=np.array([float(r.get("r_err_deg", math.inf)) for r in rows]),
+            confidence=np.array([float(r.get("confidence") or 0.0) for r in rows]),
+            t95_m=np.array([math.nan if r.get("t95_m") is None else float(r["t95_m"]) for r in rows]))
     return q
 
 

@@ -20,7 +20,10 @@ training cameras' mean up drawn up):
   one colour per reason, :data:`REASON_COLORS`);
 * ``/queries/*`` (pipeline runs): the test queries' ground truth (dark frustums; red: not
   localized by the chosen net) and the chosen net's estimates, coloured by error (green under
-  5 cm and 5°, orange under 10 cm and 10°, red beyond), each joined to its ground truth by a line.
+  5 cm and 5°, orange under 10 cm and 10°, red beyond) or, by the "colour estimates by" choice, by
+  their confidence (:func:`confidence_color`: red 0, amber 0.5, green 1), each joined to its ground
+  truth by a line and wrapped in a wireframe sphere of its predicted 95 % translation bound
+  (``t95_m``), coloured by its confidence.
 
 Clicking a camera (hovering outlines it) shows its name, status, score or errors and its images in
 the panel: training view real | render | colour σ | depth σ; candidate RGB | colour σ | depth σ |
@@ -41,7 +44,7 @@ import numpy as np
 from .scene_view import CloudConfig, RunContents, TrainingViews, add_cloud_args, cloud_config, load_run_contents
 
 __all__ = ["STATUS_COLORS", "REASON_COLORS", "COLOR_MODES", "point_colors", "point_heights", "cut_height",
-           "camera_panel", "error_color", "build_scene", "start_viewer", "view_hint", "register_cli"]
+           "camera_panel", "error_color", "confidence_color", "build_scene", "start_viewer", "view_hint", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +62,14 @@ ERROR_CLASSES = ((5.0, 5.0, (0, 170, 60)), (10.0, 10.0, (240, 150, 0)))
 COLOR_MODES = ("RGB", "colour σ", "depth σ")
 SIGMA_RANGE = (0.0, 0.3)  # colour σ ([0, 1] units) and depth σ (m) of the panel maps
 PANEL_WIDTH = 200  # px of one map in the side panel
+
+
+def confidence_color(confidence: float) -> tuple[int, int, int]:
+    """Red (0) through amber (0.5) to green (1): how much a pose estimate is trusted."""
+    c = float(np.clip(np.nan_to_num(confidence), 0.0, 1.0))
+    lo, mid, hi = np.array(FAIL_COLOR), np.array(ERROR_CLASSES[1][2]), np.array(ERROR_CLASSES[0][2])
+    col = lo + (mid - lo) * 2 * c if c < 0.5 else mid + (hi - mid) * (2 * c - 1)
+    return tuple(int(round(x)) for x in col)
 
 
 def error_color(t_err_m: float, r_err_deg: float) -> tuple[int, int, int]:
@@ -149,8 +160,9 @@ def camera_panel(contents: RunContents, kind: str, i: int, net: str | None = Non
         for name, est in q.nets.items():
             if net is not None and name != net:
                 continue
-            lines.append(f"{est.label}: " + (f"{100 * est.t_err_m[i]:.1f} cm, {est.r_err_deg[i]:.2f}°" if est.ok[i]
-                                            else "not localized"))
+            bound = f", within {100 * est.t95_m[i]:.1f} cm at 95 %" if np.isfinite(est.t95_m[i]) else ""
+            lines.append(f"{est.label}: " + (f"{100 * est.t_err_m[i]:.1f} cm, {est.r_err_deg[i]:.2f}° (confidence "
+                                            f"{est.confidence[i]:.2f}{bound})" if est.ok[i] else "not localized"))
         return "  \n".join(lines), _panel([("query", q.rgb[i])], cols=1)
     raise ValueError(f"camera kind must be train, candidate or query, got {kind!r}")
 
@@ -199,7 +211,7 @@ def build_scene(server, contents: RunContents) -> dict:
     server.initial_camera.position = tuple(pos)
     server.initial_camera.look_at = tuple(look)
     server.initial_camera.up = tuple(float(x) for x in contents.up)
-    h: dict = {"train": [], "candidates": [], "queries_gt": [], "queries_est": {}, "lines": {}}
+    h: dict = {"train": [], "candidates": [], "queries_gt": [], "queries_est": {}, "lines": {}, "spheres": {}}
 
     gui.add_markdown(f"**fastunc** · {contents.kind} run `{contents.root.name}`")
     with gui.add_folder("Point cloud"):
@@ -283,26 +295,32 @@ def build_scene(server, contents: RunContents) -> dict:
         for i in range(len(q.names)):
             h["queries_gt"].append(frustum(f"/queries/gt/{i:04d}", q.c2w_gt[i], q.K, qhw, GT_COLOR, "query", i))
         for net, est in q.nets.items():
-            hs, segs, seg_cols = [], [], []
+            hs, segs, seg_cols, spheres = [], [], [], []
             for i in np.flatnonzero(est.ok):
                 col = error_color(est.t_err_m[i], est.r_err_deg[i])
                 hs.append(frustum(f"/queries/{net}/{i:04d}", est.c2w[i], q.K, qhw, col, "query", i))
                 segs.append([q.c2w_gt[i][:3, 3], est.c2w[i][:3, 3]])
                 seg_cols.append([col, col])
+                if np.isfinite(est.t95_m[i]):  # the predicted 95 % translation bound around the estimate
+                    spheres.append(sc.add_icosphere(f"/queries/{net}/t95/{i:04d}", radius=float(est.t95_m[i]),
+                                                    color=confidence_color(est.confidence[i]), subdivisions=2,
+                                                    wireframe=True, position=tuple(est.c2w[i][:3, 3])))
             h["queries_est"][net] = hs
+            h["spheres"][net] = spheres
             if segs:
                 h["lines"][net] = sc.add_line_segments(f"/queries/{net}/errors", np.asarray(segs, np.float32),
                                                        np.asarray(seg_cols, np.uint8), thickness=2.0,
                                                        thickness_units="screen")
         with gui.add_folder("Queries"):
             pick = gui.add_dropdown("estimates of", nets, initial_value=default)
+            by = gui.add_dropdown("colour estimates by", ("error", "confidence"), initial_value="error")
             summary = gui.add_markdown("")
 
         def show_net(net: str, on: bool | None = None) -> None:
             on = state.setdefault("queries_on", True) if on is None else on
             state["net"], state["queries_on"] = net, on
             for other in nets:
-                for f in h["queries_est"][other]:
+                for f in h["queries_est"][other] + h["spheres"][other]:
                     f.visible = on and other == net
                 if other in h["lines"]:
                     h["lines"][other].visible = on and other == net
@@ -313,7 +331,16 @@ def build_scene(server, contents: RunContents) -> dict:
                 f.color = GT_COLOR if est.ok[i] else FAIL_COLOR
             summary.content = _query_summary(est)
 
+        def recolour(mode: str) -> None:
+            """Estimates by their error (green < 5 cm & 5°, orange < 10, red) or by their confidence."""
+            for net, est in q.nets.items():
+                for f, i in zip(h["queries_est"][net], np.flatnonzero(est.ok)):
+                    f.color = (confidence_color(est.confidence[i]) if mode == "confidence"
+                               else error_color(est.t_err_m[i], est.r_err_deg[i]))
+
+        h["recolour"] = recolour
         pick.on_update(lambda _e: show_net(pick.value))
+        by.on_update(lambda _e: recolour(by.value))
         show_net(default)
         layers["queries"] = lambda on: show_net(state["net"], on)  # the chosen net's estimates only
 

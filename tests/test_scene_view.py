@@ -152,6 +152,11 @@ def test_camera_panels_and_colours(run):
     assert viewer.error_color(0.01, 1.0) == viewer.ERROR_CLASSES[0][2]
     assert viewer.error_color(0.07, 1.0) == viewer.ERROR_CLASSES[1][2]
     assert viewer.error_color(float("inf"), 1.0) == viewer.FAIL_COLOR
+    assert viewer.confidence_color(0.0) == viewer.FAIL_COLOR and viewer.confidence_color(1.0) == viewer.ERROR_CLASSES[0][2]
+    assert viewer.confidence_color(0.5) == viewer.ERROR_CLASSES[1][2] and viewer.confidence_color(float("nan")) == viewer.FAIL_COLOR
+    est = contents.queries.nets["finetuned"]
+    assert np.all((est.confidence >= 0) & (est.confidence <= 1)) and np.all(est.confidence[~est.ok] == 0)
+    assert np.isfinite(est.t95_m[est.ok]).all()
 
 
 def test_build_scene_objects_and_layers(run):
@@ -167,6 +172,15 @@ def test_build_scene_objects_and_layers(run):
         assert len(h["queries_gt"]) == len(q.names) and set(h["queries_est"]) == set(q.nets)
         for net, est in q.nets.items():
             assert len(h["queries_est"][net]) == int(est.ok.sum())
+            # one sphere of the predicted 95 % bound per localized query, coloured by its confidence
+            ok = np.flatnonzero(est.ok & np.isfinite(est.t95_m))
+            assert len(h["spheres"][net]) == len(ok) > 0
+            assert [tuple(s.color) for s in h["spheres"][net]] == [viewer.confidence_color(est.confidence[i]) for i in ok]
+        h["recolour"]("confidence")
+        est = q.nets["finetuned"]
+        assert [tuple(f.color) for f in h["queries_est"]["finetuned"]] == \
+            [viewer.confidence_color(est.confidence[i]) for i in np.flatnonzero(est.ok)]
+        h["recolour"]("error")
         i = c.status.index("selected")
         assert tuple(h["candidates"][i].color) == viewer.STATUS_COLORS["selected"]
         failed = [f for f, ok in zip(h["queries_gt"], q.nets["finetuned"].ok) if not ok]
