@@ -20,9 +20,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", ROOT / "docs" / "RESULTS.md", ROOT / "docs" / "BENCHMARKS.md"]
 LINKED_DOCS = DOCS + [ROOT / "docs" / "DESIGN.md", ROOT / "docs" / "FORMATS.md"]
 
-#: Options the README shows for the localizer of issue 38 before they exist in this tree's CLI.
-#: Remove an entry once the option lands (the test then checks it like any other).
-PENDING = {("localize",): {"--intrinsics"}}
 
 _FENCE = re.compile(r"```[^\n]*\n(.*?)```", re.S)
 _SPAN = re.compile(r"`([^`\n]+(?:\n[^`\n]+)*)`")
@@ -103,7 +100,7 @@ def test_every_fastunc_command_in_the_docs_exists_with_its_options(parser):
                 continue
             path.append(words[1])
             sub = subsub[words[1]]
-        known = _options(sub) | PENDING.get(tuple(path), set())
+        known = _options(sub)
         for opt in _OPTION.findall(" ".join(words[len(path):])):
             if opt not in known:
                 problems.append(f"{doc}: `{cmd}`: `fastunc {' '.join(path)}` has no option {opt}")
