@@ -53,7 +53,7 @@ import numpy as np
 from .geometry import backproject, check_intrinsics, invert_pose, pose_errors
 from .io import atomic_write_json, atomic_write_text, read_json
 from .plots import plot_cdf, plot_reliability, plot_trajectory
-from .pose_calibration import (LEVERS, MEASURES, PoseCalibration, fit_calibration, raw_measures, successes,
+from .pose_calibration import (BOUNDS, LEVERS, MEASURES, PoseCalibration, fit_calibration, raw_measures, successes,
                                uncalibrated, uncertainty_report)
 from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ransac_kabsch, ransac_pnp,
                            select_correspondences)
@@ -102,6 +102,7 @@ class LocalizeConfig:
     calibrate: bool = True  # fit (or reuse) the pose calibration on posed images never queried
     calib_lever: str = "combined"  # what the confidence is built from (fastunc.pose_calibration.LEVERS)
     calib_max: int = 200  # calibration queries per source (held-out training frames, unselected views)
+    calib_bounds: str = "constant"  # radii scales: "constant" or "regression" on the query's measures
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -113,6 +114,8 @@ class LocalizeConfig:
         if self.reproj_px <= 0 or self.inlier_m <= 0 or self.iterations < 1:
             raise ValueError(f"reproj_px/inlier_m/iterations must be positive, got "
                              f"{self.reproj_px}/{self.inlier_m}/{self.iterations}")
+        if self.calib_bounds not in BOUNDS:
+            raise ValueError(f"calib_bounds: expected one of {BOUNDS}, got {self.calib_bounds!r}")
         if self.calib_lever not in LEVERS:
             raise ValueError(f"calib_lever: expected one of {LEVERS}, got {self.calib_lever!r}")
         if self.sigma_px <= 0 or self.sigma_m <= 0 or self.spread_runs < 0 or self.calib_max < 1:
@@ -419,7 +422,7 @@ class Localizer:
         c = self.cfg
         return {k: getattr(c, k) for k in ("keep", "mode", "solver", "reproj_px", "inlier_m", "iterations", "confidence",
                                            "min_inliers", "seed", "sigma_px", "sigma_m", "spread_runs", "calib_lever",
-                                           "calib_max")}
+                                           "calib_max", "calib_bounds")}
 
     def _calibrate(self) -> None:
         """Fit the pose calibration on :func:`calibration_queries`, or reuse ``NET/calibration-SOLVER.json``
@@ -447,7 +450,7 @@ class Localizer:
                 img, K, d = self.prepare(fr.rgb, fr.depth if rgbd else None, fr.K)
                 rec = self.record(img, K, d, fr.c2w, name=fr.name)
             recs.append({"source": src, **{k: v for k, v in rec.items() if k in _CAL_KEYS}})
-        self.calibration = fit_calibration(recs, self.cfg.calib_lever, sources)
+        self.calibration = fit_calibration(recs, self.cfg.calib_lever, sources, bounds=self.cfg.calib_bounds)
         self.calibration_records = recs
         K, hw = self.camera
         try:
@@ -773,6 +776,9 @@ def _report_md(cfg: LocalizeConfig, report: dict) -> str:
         ]
         lines += [f"| {k} | {v['auroc']:.3f} | {v['precision_at']['50']:.1f} % | {v['auc']:.1f} % | "
                   f"{v['mean_confidence_failures']:.3f} |" for k, v in u["levers"].items()]
+        for name, bb in u.get("bounds_by_model", {}).items():
+            lines.append(f"\nBounds calibrated `{name}`: {bb['t68']:.1f} / {bb['t95']:.1f} % of translation errors in "
+                         f"t68 / t95, {bb['r68']:.1f} / {bb['r95']:.1f} % of rotation errors in r68 / r95.")
         lines += ["", "![reliability](reliability.png)", ""]
     return "\n".join(lines)
 
@@ -787,7 +793,8 @@ def _localize_cmd(args: argparse.Namespace) -> int:
                                 reproj_px=args.reproj_px, solver="kabsch" if args.rgbd else "pnp",
                                 inlier_m=args.inlier_m, iterations=args.iterations, seed=args.seed, threads=args.threads,
                                 plots=not args.no_plots, spread_runs=args.spread_runs,
-                                calibrate=not args.no_calibration, calib_lever=args.lever))
+                                calibrate=not args.no_calibration, calib_lever=args.lever,
+                                calib_bounds=args.bounds))
     return 0
 
 
@@ -816,6 +823,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--lever", choices=LEVERS, default=d.calib_lever,
                    help="what the confidence is built from (default %(default)s; docs/RESULTS.md)")
+    p.add_argument("--bounds", choices=BOUNDS, default=d.calib_bounds,
+                   help="how the error bounds are calibrated: one scale per radius, or scales regressed on the "
+                        "query's epistemic uncertainty and inliers (default %(default)s)")
     p.add_argument("--spread-runs", type=int, default=d.spread_runs,
                    help="RANSAC re-runs with other seeds for the 'spread' lever (default %(default)s = off)")
     p.add_argument("--no-calibration", action="store_true",

@@ -32,7 +32,7 @@ import numpy as np
 
 from .pose_solvers import error_radii
 
-__all__ = ["SUCCESS_CM", "SUCCESS_DEG", "LEVERS", "MEASURES", "PoseCalibration", "fit_calibration",
+__all__ = ["SUCCESS_CM", "SUCCESS_DEG", "LEVERS", "BOUNDS", "MEASURES", "PoseCalibration", "fit_calibration",
            "raw_measures", "lever_score", "successes", "uncalibrated", "bound_coverage", "expected_calibration_error",
            "uncertainty_report"]
 
@@ -50,6 +50,8 @@ LEVERS = ("inliers", "inlier_ratio", "epistemic", "covariance", "spread", "combi
 MEASURES = ("n_inliers", "n_corr", "epistemic", "t68_raw_m", "t95_raw_m", "r68_raw_deg", "r95_raw_deg",
             "spread_t_m", "spread_r_deg")
 _RADII = ("t68", "t95", "r68", "r95")
+#: How the radii scales are fitted (:func:`fit_calibration`).
+BOUNDS = ("constant", "regression")
 
 
 def raw_measures(cov_66: np.ndarray) -> dict:
@@ -96,6 +98,33 @@ def _features(rec: dict, lever: str, scales: dict, use_spread: bool) -> np.ndarr
     return np.array(x)
 
 
+#: Measures the "regression" bounds scale on (logs; a column is left out if a calibration query lacks it).
+_BOUND_FEATURES = ("epistemic", "inlier_ratio", "inliers")
+
+
+def _bound_features(rec: dict, cols: list[str]) -> np.ndarray:
+    """[1 + F]: a constant and the logs of the query's measures ``cols``."""
+    v = {"epistemic": _log(rec["epistemic"]),
+         "inlier_ratio": _log(max(rec["n_inliers"], 1) / max(rec["n_corr"], 1)),
+         "inliers": _log(max(rec["n_inliers"], 1))}
+    return np.array([1.0] + [v[c] for c in cols])
+
+
+def _fit_bounds_model(loc: list[dict]) -> dict:
+    """Per axis: least squares of ``log(error / raw 68 % radius)`` on :data:`_BOUND_FEATURES`, and the 68th / 95th
+    percentiles of its residuals (normalised split-conformal: the radius is ``raw · exp(fit + quantile)``)."""
+    cols = [c for c in _BOUND_FEATURES if all(np.isfinite(_bound_features(r, [c])).all() for r in loc)]
+    A = np.stack([_bound_features(r, cols) for r in loc])
+    model = {}
+    for axis, err, unit in (("t", "t_err_m", "m"), ("r", "r_err_deg", "deg")):
+        y = np.log(np.maximum(np.array([r[err] / max(r[f"{axis}68_raw_{unit}"], 1e-300) for r in loc]), 1e-6))
+        coef = np.linalg.lstsq(A, y, rcond=None)[0]
+        res = y - A @ coef
+        model[axis] = {"cols": cols, "coef": coef.tolist(), "q68": float(np.quantile(res, 0.68)),
+                       "q95": float(np.quantile(res, 0.95))}
+    return model
+
+
 def _sigmoid(z):
     return 1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0)))
 
@@ -129,6 +158,8 @@ class PoseCalibration:
     mean: list = field(default_factory=list)  # feature standardisation
     std: list = field(default_factory=list)
     use_spread: bool = False  # the combined lever includes the RANSAC re-run spread
+    bounds: str = "constant"  # radii scales: "constant" (one per radius) or "regression" (on the query's measures)
+    bounds_model: dict = field(default_factory=dict)  # "regression": per axis (t, r) its coefficients and quantiles
     calibrated: bool = False  # False: no calibration queries (scales 1, confidence from the raw covariance)
     n_queries: int = 0  # calibration queries (localized or not)
     n_failures: int = 0  # of them, failures (> 5 cm or 5°, or not localized)
@@ -168,16 +199,33 @@ class PoseCalibration:
         if not rec["ok"] or cov_66 is None:
             return {**out, **{k: None for k in ("sigma_t_m", "sigma_r_deg", "t68_m", "t95_m", "r68_deg", "r95_deg",
                                                  "cov")}}
-        s = self.scales
+        radii = self.radii(rec)
+        s = {k: radii[f"{k}_{'m' if k[0] == 't' else 'deg'}"] / max(rec[f"{k}_raw_{'m' if k[0] == 't' else 'deg'}"], 1e-300)
+             for k in ("t68", "r68")}
         d = np.array([s["r68"]] * 3 + [s["t68"]] * 3)
         cov = cov_66 * d[:, None] * d[None, :]
         out.update({
             "sigma_t_m": float(math.sqrt(max(np.trace(cov[3:, 3:]), 0.0))),
             "sigma_r_deg": float(math.degrees(math.sqrt(max(np.trace(cov[:3, :3]), 0.0)))),
-            "t68_m": s["t68"] * rec["t68_raw_m"], "t95_m": s["t95"] * rec["t95_raw_m"],
-            "r68_deg": s["r68"] * rec["r68_raw_deg"], "r95_deg": s["r95"] * rec["r95_raw_deg"],
-            "cov": cov.tolist() if np.all(np.isfinite(cov)) else None,
+            **radii, "cov": cov.tolist() if np.all(np.isfinite(cov)) else None,
         })
+        return out
+
+    def radii(self, rec: dict) -> dict:
+        """``t68_m``, ``t95_m``, ``r68_deg``, ``r95_deg`` of one localized query: its raw radii times the
+        calibrated scales (``bounds = "regression"``: scales that depend on its measures, falling back to the
+        constant ones where a measure is missing)."""
+        out = {}
+        for axis, unit in (("t", "m"), ("r", "deg")):
+            m = self.bounds_model.get(axis) if self.bounds == "regression" else None
+            z = _bound_features(rec, m["cols"]) if m else None
+            for q in ("68", "95"):
+                if z is not None and np.all(np.isfinite(z)):
+                    scale = math.exp(float(np.dot(m["coef"], z)) + m[f"q{q}"])
+                    raw = rec[f"{axis}68_raw_{unit}"]
+                else:
+                    scale, raw = self.scales[f"{axis}{q}"], rec[f"{axis}{q}_raw_{unit}"]
+                out[f"{axis}{q}_{unit}"] = float(scale * raw)
         return out
 
 
@@ -186,19 +234,24 @@ def uncalibrated() -> PoseCalibration:
     return PoseCalibration(lever="covariance", calibrated=False)
 
 
-def fit_calibration(records: list[dict], lever: str = "combined", sources: dict | None = None) -> PoseCalibration:
+def fit_calibration(records: list[dict], lever: str = "combined", sources: dict | None = None, *,
+                    bounds: str = "constant", quiet: bool = False) -> PoseCalibration:
     """Fit the radii scales and the confidence map on calibration queries with ground truth.
 
     Args:
         records: per query ``ok``, ``t_err_m``, ``r_err_deg`` and the :data:`MEASURES`.
         lever: the confidence's lever (:data:`LEVERS`).
         sources: recorded as is (where the queries came from).
+        bounds: ``"constant"`` radii scales or ``"regression"`` on the query's measures (:meth:`PoseCalibration.radii`).
+        quiet: no warning about few failures (refits for reports).
 
     Returns:
         a :class:`PoseCalibration`; :func:`uncalibrated` if no query was localized.
     """
     if lever not in LEVERS:
         raise ValueError(f"lever: expected one of {LEVERS}, got {lever!r}")
+    if bounds not in BOUNDS:
+        raise ValueError(f"bounds: expected one of {BOUNDS}, got {bounds!r}")
     loc = [r for r in records if r["ok"] and math.isfinite(r["t68_raw_m"]) and math.isfinite(r["r68_raw_deg"])]
     fails = int((~successes(records)).sum())
     if len(loc) < 2:
@@ -224,17 +277,22 @@ def fit_calibration(records: list[dict], lever: str = "combined", sources: dict 
     X = np.where(np.isnan(X), col_lo - 1.0, X)  # "-inf" scores (e.g. a zero spread's log) sit below the rest
     y = successes(loc).astype(np.float64)
     w, mu, sd = _fit_logistic(X, y)
-    if fails < 5 or fails > len(records) - 5:
+    if not quiet and (fails < 5 or fails > len(records) - 5):
         log.warning("pose calibration: %d failures among %d calibration queries: the confidence map is poorly "
                     "determined", fails, len(records))
     return PoseCalibration(lever=lever, scales=scales, weights=w.tolist(), mean=mu.tolist(), std=sd.tolist(),
-                           use_spread=use_spread, calibrated=True, n_queries=len(records), n_failures=fails,
+                           use_spread=use_spread, bounds=bounds,
+                           bounds_model=_fit_bounds_model(loc) if bounds == "regression" else {},
+                           calibrated=True, n_queries=len(records), n_failures=fails,
                            sources=sources or {})
 
 
-def bound_coverage(records: list[dict]) -> dict:
+def bound_coverage(records: list[dict], calibration: PoseCalibration | None = None) -> dict:
     """Share (%) of the localized queries whose error lies inside each predicted radius: ``t68``, ``t95``
-    (translation), ``r68``, ``r95`` (rotation); ``n`` queries counted."""
+    (translation), ``r68``, ``r95`` (rotation); ``n`` queries counted. The radii are the records' own
+    (``t68_m``, ...), or those ``calibration`` gives them."""
+    if calibration is not None:
+        records = [{**r, **calibration.radii(r)} for r in records if r["ok"] and math.isfinite(r["t68_raw_m"])]
     loc = [r for r in records if r["ok"] and r.get("t68_m") is not None]
     out = {"n": len(loc)}
     for key, err, unit in (("t68", "t_err_m", "m"), ("t95", "t_err_m", "m"), ("r68", "r_err_deg", "deg"),
@@ -271,7 +329,12 @@ def uncertainty_report(records: list[dict], calibration: PoseCalibration, cal_re
 
     conf = np.array([r["confidence"] for r in records], np.float64)
     out = {"lever": calibration.lever, "n_queries": len(records), "n_failures": int(fail.sum()), **scores(conf),
-           "bounds": bound_coverage(records), "levers": {}}
+           "bounds": bound_coverage(records), "bounds_model": calibration.bounds, "levers": {}, "bounds_by_model": {}}
+    if calibration.calibrated and cal_records:
+        for b in BOUNDS:
+            cl = calibration if b == calibration.bounds else fit_calibration(cal_records, calibration.lever, bounds=b,
+                                                                              quiet=True)
+            out["bounds_by_model"][b] = bound_coverage(records, cl)
     for lever in LEVERS:
         row = {}
         if lever != "combined":
@@ -283,7 +346,7 @@ def uncertainty_report(records: list[dict], calibration: PoseCalibration, cal_re
             row.update(scores(conf))
         elif calibration.calibrated and cal_records:
             try:
-                cl = fit_calibration(cal_records, lever)
+                cl = fit_calibration(cal_records, lever, quiet=True)
             except ValueError:
                 continue
             row.update(scores(np.array([cl.confidence(r) for r in records])))

@@ -219,3 +219,30 @@ def test_expected_calibration_error():
     assert math.isnan(expected_calibration_error(np.array([np.nan]), np.array([True])))
     with pytest.raises(ValueError, match="not a pose calibration"):
         PoseCalibration.from_dict({"lever": "psychic"})
+
+
+def test_regression_bounds_follow_a_shift_the_constant_scale_misses():
+    """Errors whose scale grows with the epistemic uncertainty (x e^(2 log epi)); calibration queries with low
+    epistemic values, test queries with higher ones: the constant scale undercovers the test queries, the
+    regression bounds extrapolate and keep their shares."""
+    rng = np.random.default_rng(8)
+
+    def draw(n, epi_lo, epi_hi):
+        recs = []
+        for rec, cov in _records(rng, n, 1.0, fail_frac=0.0):
+            epi = float(np.exp(rng.uniform(np.log(epi_lo), np.log(epi_hi))))
+            grow = (epi / 0.1) ** 1.0
+            rec.update(epistemic=epi, t_err_m=rec["t_err_m"] * grow, r_err_deg=rec["r_err_deg"] * grow)
+            recs.append(rec)
+        return recs
+
+    cal_recs, test = draw(1500, 0.05, 0.2), draw(1500, 0.2, 0.4)
+    const = fit_calibration(cal_recs, bounds="constant")
+    reg = fit_calibration(cal_recs, bounds="regression")
+    assert bound_coverage(cal_recs, const)["t68"] == pytest.approx(68, abs=1.5)
+    b_const, b_reg = bound_coverage(test, const), bound_coverage(test, reg)
+    assert b_const["t95"] < 80 and b_const["r95"] < 80, b_const
+    assert abs(b_reg["t68"] - 68) < 6 and abs(b_reg["t95"] - 95) < 4 and abs(b_reg["r95"] - 95) < 4, b_reg
+    assert PoseCalibration.from_dict(reg.to_dict()).radii(test[0]) == reg.radii(test[0])
+    with pytest.raises(ValueError, match="bounds"):
+        fit_calibration(cal_recs, bounds="magic")

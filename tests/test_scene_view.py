@@ -174,7 +174,7 @@ def test_build_scene_objects_and_layers(run):
             assert len(h["queries_est"][net]) == int(est.ok.sum())
             # one sphere of the predicted 95 % bound per localized query, coloured by its confidence
             ok = np.flatnonzero(est.ok & np.isfinite(est.t95_m))
-            assert len(h["spheres"][net]) == len(ok) > 0
+            assert len(h["spheres"][net]) == len(ok) == int(est.ok.sum())
             assert [tuple(s.color) for s in h["spheres"][net]] == [viewer.confidence_color(est.confidence[i]) for i in ok]
         h["recolour"]("confidence")
         est = q.nets["finetuned"]
