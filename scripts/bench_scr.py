@@ -114,7 +114,7 @@ def main(argv=None) -> int:
         modes = ("all", "confident", "uncertain") if loss == "evidential" else ("all",)
         for mode in modes:
             lc = LocalizeConfig(run=str(run), scene=scene, out=str(run / f"localize-{mode}"), mode=mode,
-                                keep=args.keep, every=args.test_every, threads=args.threads)
+                                keep=args.keep, every=args.test_every, threads=args.threads, calibrate=False)
             rep = run_localize(lc, frames=queries)
             label = f"{'E-SCRNet' if loss == 'evidential' else 'SCRNet'}, {mode}"
             results["localize"][label] = rep["summary"]

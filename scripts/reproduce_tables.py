@@ -336,7 +336,7 @@ _FRAMES: dict = {}
 def localize_once(lc: LocalizeConfig, run: Path, name: str, mode: str) -> dict:
     """Localize the queries with the net in ``run`` into ``RUN/localize-MODE`` unless its report exists;
     returns the report's summary."""
-    lc = dataclasses.replace(lc, run=str(run), out=str(run / f"localize-{mode}"), mode=mode)
+    lc = dataclasses.replace(lc, run=str(run), out=str(run / f"localize-{mode}"), mode=mode, calibrate=False)  # tables: accuracy only
     rep = Path(lc.out) / "report.json"
     if rep.is_file():
         return read_json(rep)["summary"]
