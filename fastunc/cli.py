@@ -21,7 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.candidates",
     "fastunc.render_views",
     "fastunc.bench",
-    "fastunc.scr_train",
+    "fastunc.scr_cli",  # scr train, scr predict
     "fastunc.localize",
     "fastunc.select",
     "fastunc.pipeline",  # pipeline and demo
@@ -29,10 +29,6 @@ COMMAND_MODULES: tuple[str, ...] = (
     "fastunc.scene_view",  # export
     "fastunc.sweep",  # scenes x seeds, serially or as Ray tasks
 )
-
-
-class CLIError(Exception):
-    """A user-facing error: printed as ``fastunc: error: ...`` with exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:  # user errors: bad options, missing files
         print(f"fastunc: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -116,7 +116,7 @@ class FitConfig:
     # two-cycle base -2.7 -> +2.7 points under 5 cm/5°, 5 seeds; from the 3000-step base, seed 0, -5.2 -> -1.4;
     # every 16th +8.1; docs/RESULTS.md).  A synthetic scene with exact poses and one exposure is better plain (the
     # demo: -0.8 dB test PSNR, the views' median gain -0.27 -> -0.09 cm), so the demo preset turns both off
-    # (fastunc.pipeline.DEMO_SETTINGS).
+    # (fastunc.stages.DEMO_SETTINGS).
     appearance: str = "affine"  # "none" or "affine": a colour transform per training frame (module docstring)
     appearance_reg: float = 1e-2  # weight of the affine transforms' distance from the identity
     pose_refine: bool = True  # camera refinement: a centred SE(3) correction per training frame (FramePoseCorrection)

@@ -49,7 +49,8 @@ from .io import atomic_write_json, atomic_write_text
 from .plots import plot_cdf, plot_trajectory
 from .poses import write_poses
 from .progress import progress_bar
-from .scr_train import STRIDE, frame_targets, load_checkpoint, load_frames, predict_frame
+from .scr_data import STRIDE, frame_targets, load_frames
+from .scr_predict import load_checkpoint, predict_frame
 from .threads import torch_threads
 
 __all__ = [
@@ -62,6 +63,7 @@ __all__ = [
     "SOLVERS",
     "ransac_kabsch",
     "summarize_errors",
+    "learning_curve_point",
     "run_localize",
     "register_cli",
 ]
@@ -349,6 +351,19 @@ def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig, *, progress: b
             "c2w_est": res.c2w, "c2w_gt": np.asarray(fr.c2w, np.float64),
         })
     return records
+
+
+def learning_curve_point(net, center, frames) -> dict:
+    """One point of a training's learning curve (:data:`fastunc.scr_train.CurvePoint`): localize
+    ``frames`` with ``net`` (in eval mode; confident 60 % for the evidential head, all cells for L1)
+    given the scene centre ``center`` [3]: ``median_t_cm``, ``median_r_deg``, ``acc_5cm_5deg`` (%)
+    and ``coord_l1_m`` (mean L1 of the predicted scene coordinates over valid cells)."""
+    lc = LocalizeConfig(run="", scene="", mode="confident" if net.evidential else "all", plots=False)
+    with torch.no_grad():
+        recs = localize_frames(net, {"center": center}, frames, lc, progress=False)
+    s = summarize_errors(np.array([r["t_err_m"] for r in recs]), np.array([r["r_err_deg"] for r in recs]))
+    return {"median_t_cm": s["median_t_cm"], "median_r_deg": s["median_r_deg"], "acc_5cm_5deg": s["acc_5cm_5deg"],
+            "coord_l1_m": float(np.nanmean([r["coord_l1_m"] for r in recs]))}
 
 
 def query_frames(cfg: LocalizeConfig, ckpt: dict):

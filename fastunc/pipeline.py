@@ -1,50 +1,13 @@
-"""``fastunc pipeline SCENE``: the whole method, stage after stage, resumable, with one report.
+"""``fastunc pipeline SCENE`` and ``fastunc demo``: the whole method, stage after stage, resumable, with one
+report.
 
-Stages (paper Sec. III and IV), each writing into the run folder ``RUN``::
-
-    fit         U-NeRF on every K-th real training frame           RUN/fit/          (fastunc.fit)
-    candidates  candidate novel-view poses                         RUN/candidates.txt (fastunc.candidates)
-    render      RGB-D + colour/depth uncertainty per candidate     RUN/render/       (fastunc.render_views)
-    scr         E-SCRNet on the real frames                        RUN/scr/          (fastunc.scr_train)
-    select      prune by render uncertainty, keep k by epistemic   RUN/select/       (fastunc.select)
-    finetune    E-SCRNet from RUN/scr on real ∪ selected (κ)       RUN/finetune/     (fastunc.scr_train)
-    control     the same finetuning on the real frames only        RUN/control/      (``control = false``: off)
-    localize    RANSAC-PnP on the test split, every net            RUN/localize/{real,finetuned,control}/
-
-then ``RUN/report.md``, ``RUN/report.json`` and ``RUN/figures/`` (the selected views with their
-uncertainty maps, error CDFs of the nets, the finetuned net's trajectory), with each stage's wall
-time.  The report is rewritten on every invocation (it is cheap).  The control run has as many
-extra steps as the finetuning, so the table separates what the selected views bring from what more
-training brings.
-
-Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exists; the marker is
-written atomically after all of the stage's outputs (which are themselves written atomically by the
-stage modules), so an interrupted stage never looks complete.  On a re-run a complete stage is
-skipped unless (a) its settings changed (the marker records them: the stage's config section and the
-top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it
-depends on ran in this invocation, or (c) ``redo`` names it; then its outputs are removed and it
-runs again.  The marker also records the stage's whole config as it ran, defaults included: a stage
-skipped although this version's defaults differ (an upgrade changed one) says which, and that
-``--redo STAGE`` runs it with them; it is not re-run unasked.  An interrupted stage (``stages/<stage>.started.json`` without the marker, same settings) continues from its own checkpoints: fit and SCR training resume
-from ``checkpoint.pt``, rendering skips complete views.  Dependencies: candidates ← fit;
-render ← fit, candidates; select ← render, scr; finetune ← scr, select; control ← scr;
-localize ← scr, finetune, control.
-
-Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): top-level ``scene``,
-``every``, ``k``, ``downscale``, ``control`` and one table per stage, holding fields of that stage's config
-(``[fit]`` = :class:`fastunc.fit.FitConfig` with ``[fit.field]`` / ``[fit.march]``,
-``[candidates]`` = :class:`~fastunc.candidates.CandidateConfig`, ``[render]`` =
-:class:`~fastunc.render_views.RenderConfig` (``[render.march]``), ``[scr]`` and ``[finetune]`` =
-:class:`~fastunc.scr_train.TrainConfig` (finetune starts from the ``[scr]`` values), ``[select]`` =
-:class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localize.LocalizeConfig`).
-Paths and the fields the pipeline sets itself (scene, out, every, downscale, extra, init, ...) are
-refused in the tables.  Command-line flags override the file.  Unless set, the candidate count is
-``2 k``, finetuning (and the control) takes half the ``[scr]`` steps, and the selection's pixel
-thresholds are the finetune stage's (so "reliable" means the same in both).
+The stages, their configs and the rules by which a stage is skipped, resumed or run again are
+:mod:`fastunc.stages`'s; the report is :mod:`fastunc.report`'s. This module drives them:
+:func:`run_pipeline` runs every stage of a run folder, then writes the report.
 
 ``fastunc demo`` runs all of this on the built-in demo scene (generated into ``RUN/scene`` if
-absent) with :data:`DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its plateau
-(4000 steps of 4 images, L1 warm-up) and both finetuning arms of 700 steps — 8.7 min on a quiet
+absent) with :data:`fastunc.stages.DEMO_SETTINGS`: a U-NeRF of 1000 steps, an E-SCRNet trained to its
+plateau (4000 steps of 4 images, L1 warm-up) and both finetuning arms of 700 steps — 8.7 min on a quiet
 2-core AVX2 (Zen 3) host with the ``local`` engine (fit 239 s beside E-SCRNet 381 s, which takes the
 fit's core once the fit and render end; then finetune 102 s beside control 95 s; docs/BENCHMARKS.md).
 
@@ -56,418 +19,19 @@ after another in this process. Both follow the same resume rules.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
-import json
-import logging
-import math
-import shutil
-import sys
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
+from .report import result_table, write_report
+from .scene_view import view_hint
+from .stages import (DEMO_SETTINGS, STAGES, PipelineConfig, cli_settings, ensure_demo_scene, file_config, prepare_run,
+                     run_stage, say, stage_configs)
 
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
-from .viewer import view_hint
+__all__ = ["run_pipeline", "run_demo", "register_cli"]
 
-__all__ = ["PipelineConfig", "STAGES", "STAGE_FUNCS", "DEMO_SETTINGS", "run_pipeline", "run_demo",
-           "prepare_run", "run_stage", "ensure_demo_scene", "result_table", "register_cli"]
 
-log = logging.getLogger(__name__)
-
-#: Stage name -> the stages whose outputs it reads, in running order.
-STAGES: dict[str, tuple[str, ...]] = {
-    "fit": (),
-    "candidates": ("fit",),
-    "render": ("fit", "candidates"),
-    "scr": (),
-    "select": ("render", "scr"),
-    "finetune": ("scr", "select"),
-    "control": ("scr",),
-    "localize": ("scr", "finetune", "control"),
-}
-#: Outputs of each stage relative to RUN (removed before a stale stage runs again).
-OUTPUTS: dict[str, tuple[str, ...]] = {
-    "fit": ("fit",), "candidates": ("candidates.txt", "candidates.json"), "render": ("render",),
-    "scr": ("scr",), "select": ("select",), "finetune": ("finetune",), "control": ("control",),
-    "localize": ("localize",),
-}
-#: The per-stage tables of a config (``control`` has none: it takes ``[scr]`` and ``[finetune]``).
-SECTIONS = ("fit", "candidates", "render", "scr", "select", "finetune", "localize")
-#: Fields a stage table may not set: the pipeline sets them (paths, the few-view setting, chaining).
-_FORBIDDEN = {
-    "fit": ("scene", "out", "every", "downscale"),
-    "candidates": (),
-    "render": ("run", "candidates", "split", "out", "force"),
-    "scr": ("scene", "out", "every", "downscale", "extra", "init", "resume"),
-    "select": ("render_dir", "scr_run", "out", "k"),
-    "finetune": ("scene", "out", "every", "downscale", "extra", "init", "resume"),
-    "localize": ("run", "scene", "out"),
-}
-#: Top-level settings each stage depends on (with its own table; select also reads [finetune]).
-_USES = {"fit": ("scene", "every", "downscale"), "candidates": ("k",), "render": (),
-         "scr": ("scene", "every", "downscale"), "select": ("k",), "finetune": ("scene", "every", "downscale"),
-         "control": ("scene", "every", "downscale", "control"), "localize": ("scene", "control")}
-_SECTIONS_USED = {"select": ("select", "finetune"), "finetune": ("scr", "finetune"), "control": ("scr", "finetune")}
-#: Localized nets: name under RUN/localize -> (its run folder, row label in the report).
-NETS = {"real": ("scr", "E-SCRNet"), "control": ("control", "E-SCRNet finetuned, real only"),
-        "finetuned": ("finetune", "E-SCRNet finetuned")}
-
-
-@dataclass
-class PipelineConfig:
-    """``fastunc pipeline``: top-level settings and one dict of stage-config fields per stage."""
-
-    scene: str = ""  # scene folder (anything fastunc.scene.load_scene reads)
-    out: str = "runs/pipeline"  # run folder
-    every: int = 4  # few-view setting: every K-th frame of the training split (U-NeRF and E-SCRNet)
-    k: int = 100  # rendered views to select (paper: 100 for 7-Scenes)
-    downscale: int = 1  # image downscale of U-NeRF and E-SCRNet (renders are at the fit's resolution)
-    control: bool = True  # also finetune on the real frames only, same settings (the extra steps' share)
-    fit: dict = field(default_factory=dict)  # FitConfig fields
-    candidates: dict = field(default_factory=dict)  # CandidateConfig fields (n defaults to 2 k)
-    render: dict = field(default_factory=dict)  # RenderConfig fields
-    scr: dict = field(default_factory=dict)  # TrainConfig fields, E-SCRNet on the real frames
-    select: dict = field(default_factory=dict)  # SelectConfig fields
-    finetune: dict = field(default_factory=dict)  # TrainConfig fields over [scr]'s, finetuning
-    localize: dict = field(default_factory=dict)  # LocalizeConfig fields
-
-    @classmethod
-    def from_dict(cls, d: dict, where: str = "config") -> "PipelineConfig":
-        """Build from a (partial) dict; unknown keys raise ValueError naming them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"{where}: unknown option(s) {bad}; top-level options are scene, out, every, k, "
-                             f"downscale, control, and the tables {list(SECTIONS)}")
-        for s in SECTIONS:
-            if s in d and not isinstance(d[s], dict):
-                raise ValueError(f"{where}: {s!r} must be a table/object of {s} settings")
-        return cls(**copy.deepcopy(d))
-
-    def merged(self, other: dict) -> "PipelineConfig":
-        """A copy with ``other``'s top-level values and table entries laid over this one's (nested tables, such
-        as ``fit.march``, entry by entry too)."""
-        def lay(base, top):
-            if not (isinstance(base, dict) and isinstance(top, dict)):
-                return top
-            return {**base, **{k: lay(base.get(k), v) for k, v in top.items()}}
-
-        d = asdict(self)
-        for k, v in other.items():
-            d[k] = lay(d[k], v) if k in SECTIONS else v
-        return PipelineConfig.from_dict(d)
-
-    def validate(self) -> "PipelineConfig":
-        if not self.scene:
-            raise ValueError("pipeline: no scene given")
-        for name in ("every", "k", "downscale"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {getattr(self, name)}")
-        stage_configs(self)  # every table builds
-        return self
-
-
-# ----------------------------------------------------------------------------------------------
-# stage configs
-
-
-def _fields(cls, d: dict, where: str, forbidden: tuple[str, ...]) -> dict:
-    names = {f.name for f in dataclasses.fields(cls)}
-    bad = sorted(set(d) - names)
-    if bad:
-        raise ValueError(f"{where}: unknown option(s) {bad}")
-    set_here = sorted(set(d) & set(forbidden))
-    if set_here:
-        raise ValueError(f"{where}: {set_here} are set by the pipeline (use the top-level options)")
-    return dict(d)
-
-
-def stage_configs(cfg: PipelineConfig) -> dict:
-    """The config object of every stage, with the pipeline's paths and chaining filled in."""
-    from .candidates import CandidateConfig
-    from .fit import FitConfig
-    from .localize import LocalizeConfig
-    from .render_views import RenderConfig
-    from .scr_train import TrainConfig
-    from .select import SelectConfig
-    from .unerf import MarchConfig
-
-    run = Path(cfg.out)
-    common = {"every": int(cfg.every), "downscale": int(cfg.downscale)}
-    d = _fields(FitConfig, cfg.fit, "[fit]", _FORBIDDEN["fit"])
-    fit = FitConfig.from_dict({**d, "scene": cfg.scene, "out": str(run / "fit"), **common}, where="[fit]").validate()
-    d = _fields(CandidateConfig, cfg.candidates, "[candidates]", ())
-    cand = CandidateConfig(**{"n": 2 * int(cfg.k), **d}).validate()
-    d = _fields(RenderConfig, cfg.render, "[render]", _FORBIDDEN["render"])
-    if isinstance(d.get("march"), dict):
-        d["march"] = MarchConfig(**d["march"])
-    if d.get("depth_range") is not None:
-        d["depth_range"] = tuple(d["depth_range"])
-    render = RenderConfig(run=str(run / "fit"), candidates=str(run / "candidates.txt"), out=str(run / "render"),
-                          **d).validate()
-    scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
-    scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0, "restart": 0.0,  # from a trained net: one cycle
-            **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
-    sel_file = run / "select" / "selection.json"
-    finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
-                           extra=[str(sel_file)], init=str(run / "scr"))
-    control = (TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "control"), **common,
-                           init=str(run / "scr")) if cfg.control else None)
-    d = _fields(SelectConfig, cfg.select, "[select]", _FORBIDDEN["select"])
-    d = {"pixel_max_color_var": finetune.max_color_var, "pixel_max_depth_var": finetune.max_depth_var,
-         "pixel_min_opacity": finetune.min_opacity, **d}
-    select = SelectConfig(render_dir=str(run / "render"), scr_run=str(run / "scr"), k=int(cfg.k),
-                          out=str(sel_file), **d)
-    d = _fields(LocalizeConfig, cfg.localize, "[localize]", _FORBIDDEN["localize"])
-    loc = {name: LocalizeConfig(run=str(run / src), scene=cfg.scene, out=str(run / "localize" / name), **d)
-           for name, (src, _) in NETS.items() if cfg.control or name != "control"}
-    return {"fit": fit, "candidates": cand, "render": render, "scr": scr, "select": select, "finetune": finetune,
-            "control": control, "localize": loc}
-
-
-#: Stage-table fields that change only how fast a stage runs, not what it computes: left out of the
-#: settings a marker records, so a run resumed with another thread count skips its finished stages.
-SPEED_ONLY = ("threads",)
-
-
-def _settings(cfg: PipelineConfig, stage: str) -> dict:
-    """What a stage's result depends on (recorded in its marker; a change re-runs the stage)."""
-    top = {k: getattr(cfg, k) for k in _USES[stage]}
-    if "scene" in top:
-        top["scene"] = str(Path(cfg.scene).resolve())
-    tables = {s: {k: v for k, v in getattr(cfg, s).items() if k not in SPEED_ONLY}
-              for s in _SECTIONS_USED.get(stage, (stage,))}
-    return json.loads(json.dumps({**top, **tables}))
-
-
-def _resolved(config, run: Path) -> dict:
-    """A stage's whole config as it runs, defaults included, flattened to ``{"field.sub": value}`` (JSON
-    values), with this run's folder written ``RUN`` (a copied run compares equal) and the
-    :data:`SPEED_ONLY` fields left out.  ``config``: the stage's dataclass, or a dict of them (localize)."""
-    def plain(c):
-        if dataclasses.is_dataclass(c):
-            return {f.name: plain(getattr(c, f.name)) for f in dataclasses.fields(c)}
-        return {k: plain(v) for k, v in c.items()} if isinstance(c, dict) else c
-
-    text = json.dumps(plain(config), default=str)
-    for prefix in {str(run.resolve()), str(run)}:
-        text = text.replace(json.dumps(prefix)[1:-1], "RUN")
-    flat: dict = {}
-
-    def walk(d, key):
-        if isinstance(d, dict) and d:
-            for k, v in d.items():
-                walk(v, f"{key}.{k}" if key else k)
-        elif key.rsplit(".", 1)[-1] not in SPEED_ONLY:
-            flat[key] = d
-    walk(json.loads(text), "")
-    return flat
-
-
-def _defaults_changed(marker: dict, resolved: dict) -> list[str]:
-    """Fields whose value in ``resolved`` (this code's) differs from the one a marker recorded when its stage
-    ran: a default that changed since (the stage's settings, its config table, did not).  Only fields both
-    know are compared: a field added since defaults to what the code did before it (e.g. render's
-    ``appearance``), one removed since has no value here.  [] for a marker from before markers recorded it."""
-    then = marker.get("resolved")
-    if not isinstance(then, dict):
-        return []
-    return sorted(k for k in set(then) & set(resolved) if then[k] != resolved[k])
-
-
-# ----------------------------------------------------------------------------------------------
-# stages: each takes (stage config, run folder) and returns a small JSON-able summary
-
-
-def _stage_fit(fc, run: Path) -> dict:
-    from .fit import fit
-
-    s = fit(fc, resume=(run / "fit" / "checkpoint.pt").is_file())
-    return {"iters": s["iters"], "train_seconds": s["train_seconds"], "train_frames": s["train_frames"],
-            "image_hw": s["image_hw"], "psnr": s["final"].get("psnr"), "depth_mae_m": s["final"].get("depth_mae_m"),
-            "appearance": fc.appearance, "pose_refinement": s.get("pose_refinement")}
-
-
-def _fit_extras(f: dict) -> str:
-    """The report's note on the fit's per-frame settings: colour transforms, and how far the cameras moved."""
-    out = "; per-frame colour transform" if f.get("appearance") == "affine" else ""
-    if f.get("pose_refinement"):
-        m = f["pose_refinement"]
-        out += (f"; cameras refined: moved {m['mean_cm']:.1f} cm (max {m['max_cm']:.1f}), {m['mean_deg']:.2f}° "
-                f"(max {m['max_deg']:.2f}) on average; views are posed in the scene's world")
-    return out
-
-
-def _stage_candidates(cc, run: Path) -> dict:
-    from .candidates import run_candidates
-
-    cands, _ = run_candidates(run / "fit", cc, out=run / "candidates.txt")
-    return {"n": len(cands.names), "proposals": cands.proposals, "rejected": cands.rejected}
-
-
-def _stage_render(rc, run: Path) -> dict:
-    from .render_views import render_views
-
-    return render_views(rc)["aggregate"]
-
-
-def _train(tc) -> dict:
-    from .scr_train import cycles, load_checkpoint, run_train
-
-    tc = dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file())
-    run_train(tc)
-    _, ck = load_checkpoint(tc.out)
-    ran = dataclasses.replace(tc, restarts=ck["train_config"].get("restarts", 1))  # as resolved (older runs: 1)
-    return {"steps": int(ck["step"]), "cycles": cycles(ran), "train_seconds": float(ck["train_seconds"]),
-            "n_views": int(ck["n_views"]), "n_real": int(ck["n_real"]), "resumed": tc.resume}
-
-
-def _stage_train(tc, run: Path) -> dict:  # scr and finetune
-    return _train(tc)
-
-
-def _stage_select(sc, run: Path) -> dict:
-    from .select import run_select
-
-    res = run_select(sc)
-    return {"counts": res["counts"], "score_range": res["score_range"], "selected_frames": res["selected_frames"]}
-
-
-def _stage_control(tc, run: Path) -> dict:
-    return _train(tc) if tc is not None else {"disabled": True}
-
-
-def _stage_localize(lcs: dict, run: Path) -> dict:
-    from .localize import query_frames, run_localize
-    from .scr_train import load_checkpoint
-
-    first = next(iter(lcs.values()))
-    frames = query_frames(first, load_checkpoint(first.run)[1])
-    return {name: run_localize(lc, frames=frames)["summary"] for name, lc in lcs.items()}
-
-
-#: Stage name -> function, looked up when the stage runs (tests replace entries).
-STAGE_FUNCS: dict[str, Callable] = {
-    "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_train,
-    "select": _stage_select, "finetune": _stage_train, "control": _stage_control, "localize": _stage_localize,
-}
-
-
-# ----------------------------------------------------------------------------------------------
-# markers and the runner
-
-
-def _marker(run: Path, stage: str, started: bool = False) -> Path:
-    return run / "stages" / (f"{stage}.started.json" if started else f"{stage}.json")
-
-
-def _read_marker(path: Path) -> dict | None:
-    try:
-        return read_json(path)
-    except (FileNotFoundError, ValueError):
-        return None
-
-
-def _remove_outputs(run: Path, stage: str) -> None:
-    for rel in OUTPUTS[stage]:
-        p = run / rel
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
-
-
-def _say(msg: str) -> None:
-    print(f"[pipeline] {msg}", file=sys.stderr, flush=True)
-
-
-def prepare_run(cfg: PipelineConfig, redo: tuple[str, ...] = ()) -> Path:
-    """Validate ``cfg`` and ``redo``, make the run folder and write ``RUN/pipeline.json``; returns RUN."""
-    cfg.validate()
-    bad = sorted(set(redo) - set(STAGES))
-    if bad:
-        raise ValueError(f"redo: unknown stage(s) {bad}; stages are {list(STAGES)}")
-    run = Path(cfg.out)
-    if run.is_dir() and any(run.iterdir()) and not ((run / "pipeline.json").is_file() or (run / "stages").is_dir()):
-        # stale stage outputs are removed: never do that in a folder the pipeline did not make
-        raise ValueError(f"{run}: exists, is not empty and is not a pipeline run folder; choose another --out")
-    run.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run / "pipeline.json", asdict(cfg))
-    return run
-
-
-def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, ran=(), redo: tuple[str, ...] = (),
-              progress: Callable[[str], None] = _say, invocation: str | None = None) -> bool:
-    """Run one stage of a prepared run folder (:func:`prepare_run`) unless it is complete; True if it ran.
-
-    The rules are the module docstring's (markers, settings, dependencies that ran, ``redo``).  This is
-    what :func:`run_pipeline` calls per stage, and what :mod:`fastunc.sweep` submits as one unit.
-
-    Args:
-        cfg: the pipeline config.
-        stage: a name of :data:`STAGES`.
-        configs: ``stage_configs(cfg)`` if already built.
-        ran: stages that ran earlier in this invocation (a stage whose dependency ran runs again).
-        redo: stages to run again even if complete.
-        progress: called with one line per stage event.
-        invocation: an id of this invocation, kept in the started marker.  A stage already started in
-            the same invocation (a retried task whose worker died) resumes: its dependencies that ran,
-            ran before it started, and a ``redo`` was already done.
-    """
-    deps = STAGES[stage]
-    run = Path(cfg.out)
-    configs = configs if configs is not None else stage_configs(cfg)
-    tag = f"{list(STAGES).index(stage) + 1}/{len(STAGES)} {stage}"
-    settings = _settings(cfg, stage)
-    done = _read_marker(_marker(run, stage))
-    started = _read_marker(_marker(run, stage, started=True))
-    again = invocation is not None and started is not None and started.get("invocation") == invocation
-    why = None
-    if stage in redo and not again:
-        why = "asked to redo"
-    elif any(d in ran for d in deps) and not again:
-        why = f"{', '.join(d for d in deps if d in ran)} ran again"
-    elif done is not None and done.get("settings") != settings:
-        why = "settings changed"
-    resolved = _resolved(configs[stage], run)
-    if done is not None and why is None:
-        changed = _defaults_changed(done, resolved)
-        note = ""
-        if changed:
-            shown = ", ".join(f"{k} {done['resolved'].get(k)!r} -> {resolved.get(k)!r}" for k in changed[:4])
-            note = (f"; this version's defaults differ from those it ran with ({shown}"
-                    f"{', ...' if len(changed) > 4 else ''}): --redo {stage} runs it with them")
-        progress(f"{tag}: complete, skipped ({done.get('seconds', math.nan):.1f} s when it ran){note}")
-        return False
-    if why is None and started is not None and started.get("settings") != settings:
-        why = "settings changed since the interrupted run"
-    fresh = why is not None or started is None
-    if fresh:  # nothing of this stage's outputs is reused
-        _remove_outputs(run, stage)
-        had = done is not None or started is not None
-        progress(f"{tag}: {why}: running from scratch" if had and why else f"{tag}: running")
-    else:
-        progress(f"{tag}: resuming the interrupted run")
-    _marker(run, stage).unlink(missing_ok=True)
-    atomic_write_json(_marker(run, stage, started=True), {"stage": stage, "settings": settings,
-                                                          **({"invocation": invocation} if invocation else {})})
-    t0 = time.perf_counter()
-    summary = STAGE_FUNCS[stage](configs[stage], run)
-    seconds = time.perf_counter() - t0
-    atomic_write_json(_marker(run, stage), {"stage": stage, "settings": settings, "seconds": seconds,
-                                            "resumed": not fresh, "finished": time.time(), "summary": summary,
-                                            "resolved": resolved})
-    _marker(run, stage, started=True).unlink(missing_ok=True)
-    progress(f"{tag}: done in {seconds:.1f} s")
-    return True
-
-
-def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = _say,
+def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = say,
                  ran_before: tuple[str, ...] = (), engine: str = "serial") -> dict:
     """Run (or resume) every stage, then write the report; returns the report dict.
 
@@ -476,7 +40,7 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
         redo: stages to run again even if complete (their dependents follow).
         progress: called with one line per stage event (default: ``[pipeline] ...`` on stderr).
         ran_before: steps run just before (``"scene"``: the demo's scene generation), for the report.
-        engine: ``"serial"`` (in this process, in :data:`STAGES` order) or ``"local"`` (independent
+        engine: ``"serial"`` (in this process, in :data:`fastunc.stages.STAGES` order) or ``"local"`` (independent
             stages side by side in child processes, each on its share of the cores:
             :func:`fastunc.sweep.run_units`; ``progress`` must then be picklable, e.g. a module-level
             function). The same stages run either way, under the same rules.
@@ -485,11 +49,12 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
         the report (as ``RUN/report.json``); ``report["stages"]`` says which stages ran or were skipped.
     """
     if engine == "local":
-        from .sweep import Unit, pipeline_units, run_units
+        from .sweep import run_units
         from .threads import num_threads
+        from .units import Unit, pipeline_units, ran_before_unit
 
         t_all = time.perf_counter()
-        before = [Unit(name, _ran_before_unit, (name,)) for name in ran_before]
+        before = [Unit(name, ran_before_unit, (name,)) for name in ran_before]
         units = before + pipeline_units(cfg, after=tuple(ran_before), redo=redo, progress=progress)
         # all the cores FASTUNC_THREADS allows, shared among the stages that run at once
         report = run_units(units, engine="local", cpus=num_threads())["report"]
@@ -509,203 +74,13 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     return report
 
 
-def _ran_before_unit(name: str, inputs: dict) -> dict:
-    """A unit standing for a step that already ran (the demo's scene), so the report lists it."""
-    return {"stage": name, "ran": True}
-
-
-# ----------------------------------------------------------------------------------------------
-# report
-
-
-def _fmt_pair(a, b, digits=2) -> str:
-    return f"{a:.{digits}f}, {b:.{digits}f}" if np.isfinite([a, b]).all() else "n/a"
-
-
-def result_table(report: dict) -> str:
-    """The Markdown result table of a pipeline report (also what ``fastunc demo`` prints)."""
-    lines = ["| model | training data | median (cm, °) | mean (cm, °) | < 5 cm, 5° | < 10 cm, 10° | coord L1 (m) | "
-             "RANSAC (ms) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for row in report["results"]:
-        s = row["summary"]
-        lines.append(f"| {row['model']} | {row['data']} | {_fmt_pair(s['median_t_cm'], s['median_r_deg'])} | "
-                     f"{_fmt_pair(s['mean_t_cm'], s['mean_r_deg'])} | {s['acc_5cm_5deg']:.1f} % | "
-                     f"{s['acc_10cm_10deg']:.1f} % | {s['mean_coord_l1_m']:.3f} | {s['ransac_ms_mean']:.1f} |")
-    return "\n".join(lines)
-
-
-def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
-    """``RUN/report.{md,json}`` and ``RUN/figures/`` from the stage markers and outputs."""
-    from .plots import plot_cdf
-
-    run = Path(cfg.out)
-    markers = {s: _read_marker(_marker(run, s)) or {} for s in ("scene", *STAGES)}
-    sel = read_json(run / "select" / "selection.json")
-    names = [n for n in NETS if cfg.control or n != "control"]
-    loc = {name: read_json(run / "localize" / name / "report.json") for name in names}
-    scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
-    base_steps = " + ".join(str(n) for n in scr_m.get("cycles") or [scr_m["steps"]])  # older markers: no cycles
-    data = {"real": f"{scr_m['n_real']} real frames ({base_steps} steps)",
-            "control": f"the same real frames (+{(markers['control'].get('summary') or {}).get('steps')} steps)",
-            "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
-    results = [{"model": NETS[n][1], "net": n, "data": data[n], "summary": loc[n]["summary"]} for n in names]
-    figs = run / "figures"
-    curves = {r["model"]: (np.array([f["t_err_m"] for f in loc[r["net"]]["frames"]], float),
-                           np.array([f["r_err_deg"] for f in loc[r["net"]]["frames"]], float)) for r in results}
-    plot_cdf(figs / "cdf.png", curves)
-    for src, dst in ((run / "localize" / "finetuned" / "trajectory.png", "trajectory.png"),
-                     (run / "localize" / "finetuned" / "trajectory.pdf", "trajectory.pdf"),
-                     (run / "select" / "selection.png", "selected_views.png")):
-        if src.is_file():
-            atomic_write_bytes(figs / dst, src.read_bytes())
-        else:  # e.g. no view was selected: no stale figure of an earlier run
-            (figs / dst).unlink(missing_ok=True)
-    learning_curve_figures(run, figs, [n for n in names if n != "real"])
-    stages = [{"stage": s, "status": "off" if (markers[s].get("summary") or {}).get("disabled") else
-               "ran" if s in ran else "skipped", "seconds": float(markers[s].get("seconds", math.nan))} for s in ("scene", *STAGES) if markers[s]]
-    report = {
-        "scene": cfg.scene, "run": str(run), "config": asdict(cfg), "results": results,
-        "fit": markers["fit"].get("summary", {}), "candidates": markers["candidates"].get("summary", {}),
-        "render": {k: markers["render"].get("summary", {}).get(k) for k in
-                   ("n_views", "image_hw", "rays_per_s", "mean_color_var_mean", "mean_depth_var_mean")},
-        "selection": {"policy": sel["policy"], "k": sel["k"], "counts": sel["counts"],
-                      "score_range": sel["score_range"], "selected_frames": sel["selected_frames"]},
-        "figures": sorted(p.name for p in figs.glob("*.png")),
-        "stages": stages,
-        "comparison": comparison(results),
-        "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
-        "this_invocation_seconds": seconds,
-    }
-    atomic_write_json(run / "report.json", report)
-    atomic_write_text(run / "report.md", _report_md(report))
-    return report
-
-
-def learning_curve_figures(run: Path, figs: Path, arms: list[str]) -> list[Path]:
-    """``figs/learning_curve-{median,l1}.png``: the base E-SCRNet's learning curve, then each finetuning
-    arm's (``finetuned``, ``control``) continuing from the base's last step, on the test split."""
-    from .scr_train import plot_curves, read_curve
-
-    base = read_curve(run / "scr")
-    if not base:
-        return []
-    offset = base[-1]["step"]
-    curves = {NETS["real"][1]: base}
-    for name in arms:
-        pts = read_curve(run / NETS[name][0])
-        curves[NETS[name][1]] = [{**p, "step": p["step"] + offset} for p in pts]
-    return plot_curves(curves, figs / "learning_curve", "E-SCRNet on the test split")
-
-
-def comparison(results: list[dict]) -> dict:
-    """The method's own comparison from a report's ``results``: views arm minus control (median cm,
-    points at < 5 cm/5° and < 10 cm/10°) and control minus the base net's median (the plateau check:
-    near 0 means the base had converged, so the views arm is not judged against extra steps)."""
-    s = {r["net"]: r["summary"] for r in results}
-    if "control" not in s or "finetuned" not in s:
-        return {}
-    v, c, b = s["finetuned"], s["control"], s["real"]
-    return {"views_minus_control_median_cm": v["median_t_cm"] - c["median_t_cm"],
-            "views_minus_control_acc5": v["acc_5cm_5deg"] - c["acc_5cm_5deg"],
-            "views_minus_control_acc10": v["acc_10cm_10deg"] - c["acc_10cm_10deg"],
-            "control_minus_base_median_cm": c["median_t_cm"] - b["median_t_cm"]}
-
-
-def _comparison_lines(r: dict) -> list[str]:
-    d = comparison(r["results"])
-    if not d:
-        return []
-    better = d["views_minus_control_median_cm"] <= 0 and d["views_minus_control_acc5"] >= 0 \
-        and d["views_minus_control_acc10"] >= 0
-    return [f"**Views vs control**: median {d['views_minus_control_median_cm']:+.2f} cm, "
-            f"{d['views_minus_control_acc5']:+.1f} points under 5 cm/5°, {d['views_minus_control_acc10']:+.1f} points "
-            f"under 10 cm/10° ({'the views are no worse on all three' if better else 'the views lose on at least one'}). "
-            f"Plateau check of the base net: the control's extra real-only steps moved the median by "
-            f"{d['control_minus_base_median_cm']:+.2f} cm.",]
-
-
-def _report_md(r: dict) -> str:
-    c = r["config"]
-    f, sel, cand, ren = r["fit"], r["selection"], r["candidates"], r["render"]
-    pruned = ", ".join(f"{n} {k}" for k, n in sel["counts"]["pruned"].items() if n) or "none"
-    lo, hi = sel["score_range"]["selected"]
-    slo, shi = sel["score_range"]["scored"]
-    lines = [
-        f"# fastunc pipeline report: `{r['scene']}`",
-        "",
-        f"- scene `{r['scene']}`, run folder `{r['run']}`",
-        f"- few-view: every K-th training frame, K = {c['every']}; image downscale {c['downscale']}",
-        f"- U-NeRF: {f.get('train_frames')} frames at {f.get('image_hw', ['?', '?'])[1]}x{f.get('image_hw', ['?', '?'])[0]}, "
-        f"{f.get('iters')} iterations, train PSNR {f.get('psnr') or math.nan:.2f} dB, depth MAE "
-        f"{100 * (f.get('depth_mae_m') or math.nan):.1f} cm{_fit_extras(f)}",
-        f"- candidates: {cand.get('n')} poses from {cand.get('proposals')} proposals (rejected {cand.get('rejected')}); "
-        f"rendered at {ren.get('image_hw', ['?', '?'])[1]}x{ren.get('image_hw', ['?', '?'])[0]}",
-        f"- selection ({sel['policy']} policy, k = {sel['k']}): {sel['counts']['selected']} of "
-        f"{sel['counts']['views']} views kept; pruned: {pruned}; epistemic score of the scored views "
-        f"{slo:.3g}..{shi:.3g}, of the selected {lo:.3g}..{hi:.3g}",
-        "",
-        "## Localization (test split)",
-        "",
-        result_table(r),
-        "",
-        *(["The control row was finetuned from the same E-SCRNet with the same settings and steps on the real "
-           "frames alone: the gap between it and the last row is what the selected views bring; the gap "
-           "between the first two rows is what the extra steps bring.", "", *_comparison_lines(r), ""]
-          if any(x["net"] == "control" for x in r["results"]) else []),
-        "![error CDFs](figures/cdf.png)",
-        "",
-        *(["Learning curves (test-split localization during training; the finetuning arms continue from "
-           "the base net's last step):", "", "![median error](figures/learning_curve-median.png) "
-           "![coordinate L1](figures/learning_curve-l1.png)"]
-          if "learning_curve-median.png" in r["figures"] else []),
-        "",
-        *(["![trajectory of the finetuned net](figures/trajectory.png)", ""] if "trajectory.png" in r["figures"] else []),
-        "## Selected views",
-        "",
-        *(["RGB, colour σ, depth σ (0..0.3), κ weight (black = ignored pixel), E-SCRNet epistemic uncertainty "
-           "(log scale); full list in `select/selection.csv`.", "", "![selected views](figures/selected_views.png)"]
-          if "selected_views.png" in r["figures"] else
-          ["No view was selected (all pruned: see `select/selection.csv` for each view's reason)."]),
-        "",
-        "## Wall time per stage",
-        "",
-        "| stage | this invocation | seconds |",
-        "| --- | --- | ---: |",
-    ]
-    lines += [f"| {s['stage']} | {s['status']} | {s['seconds']:.1f} |" for s in r["stages"]]
-    lines += [f"| **all stages** | | **{r['total_stage_seconds']:.1f}** |", ""]
-    return "\n".join(lines)
-
 
 # ----------------------------------------------------------------------------------------------
 # demo
 
-#: ``fastunc demo``: settings over the pipeline defaults, sized for about 10 minutes on two cores (measured:
-#: 8.7 min on 2 Zen 3 cores with the local engine; docs/BENCHMARKS.md).
-DEMO_SETTINGS: dict = {
-    "every": 4,  # 30 of the 120 training frames
-    "k": 16,
-    # the synthetic scene's poses are exact and its exposure fixed: camera refinement and per-frame colour
-    # (FitConfig's defaults, for real captures) cost it 0.8 dB and a third of the views' median gain
-    # lambda_depth 0.3 and march.render_step 0.01 meet the demo fit's quality targets (32.7 dB, 1.21 cm) but
-    # shrink the views' gain over the control (median -0.05 to -0.23 cm over three fits against -0.19 / -0.26 cm):
-    # not taken (docs/RESULTS.md, "The depth weight and the render step")
-    "fit": {"iters": 1000, "pose_refine": False, "appearance": "none"},
-    "candidates": {"n": 48},
-    "render": {},
-    # 4 images a step (half the FLOPs of the default 8): 4000 steps put the base on its plateau (the
-    # control's steps move its median by +0.03 / -0.06 / -0.13 cm over 3 seeds; 3000 or 3500 steps:
-    # -0.1 to -0.5 cm) at 60 % of the FLOPs of 8 x 3000; docs/RESULTS.md, "The demo in (about) ten minutes"
-    # One cycle: the demo's measurements (above and its 3-seed comparison) are of a 4000-step single cycle
-    "scr": {"steps": 4000, "restart": 0.0, "batch_size": 4, "ckpt_every": 500},
-    "finetune": {"lr": 5e-4, "steps": 700},  # views and control: same steps, schedule and seed
-    "select": {},
-    "localize": {},
-}
-
 
 def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[str, ...] = (),
-             progress: Callable[[str], None] = _say, engine: str = "serial") -> dict:
+             progress: Callable[[str], None] = say, engine: str = "serial") -> dict:
     """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent."""
     config = dict(config or {})
     bad = sorted({"scene", "out"} & set(config))
@@ -719,40 +94,14 @@ def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[
     return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran, engine=engine)
 
 
-def ensure_demo_scene(run, progress: Callable[[str], None] = _say) -> bool:
-    """Generate the demo scene into ``RUN/scene`` unless it is there (marker ``stages/scene.json``);
-    True if it was generated."""
-    from .demo_scene import make_demo_scene
-
-    run = Path(run)
-    scene = run / "scene"
-    if (scene / "scene.json").is_file():
-        progress("0 scene: demo scene present, reused")
-        return False
-    progress("0 scene: generating the demo scene")
-    t0 = time.perf_counter()
-    make_demo_scene(scene)
-    atomic_write_json(_marker(run, "scene"), {"stage": "scene", "seconds": time.perf_counter() - t0})
-    return True
-
 
 # ----------------------------------------------------------------------------------------------
 # CLI
 
 
-def _file_config(path: str | None) -> dict:
-    from .fit import read_config_file
-
-    return read_config_file(path) if path else {}
-
-
-def _flags(args) -> dict:
-    return {k: v for k, v in (("every", args.every), ("k", args.k), ("downscale", args.downscale)) if v is not None}
-
-
 def _pipeline_cli(args) -> int:
-    d = _file_config(args.config)
-    cfg = PipelineConfig.from_dict(d, where=args.config or "config").merged(_flags(args))
+    d = file_config(args.config)
+    cfg = PipelineConfig.from_dict(d, where=args.config or "config").merged(cli_settings(args))
     if args.scene is not None:
         cfg.scene = args.scene
     if args.out is not None:
@@ -766,9 +115,9 @@ def _pipeline_cli(args) -> int:
 
 def _demo_cli(args) -> int:
     t0 = time.perf_counter()
-    config = _file_config(args.config)
+    config = file_config(args.config)
     PipelineConfig.from_dict(config, where=args.config or "config")  # unknown keys fail here
-    report = run_demo(args.out, config={**config, **_flags(args)}, redo=tuple(args.redo or ()), engine=args.engine)
+    report = run_demo(args.out, config={**config, **cli_settings(args)}, redo=tuple(args.redo or ()), engine=args.engine)
     print(result_table(report))
     print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
           f"report: {Path(args.out) / 'report.md'}")
@@ -793,7 +142,7 @@ def register_cli(sub) -> None:
     p = sub.add_parser("pipeline", help="fit → candidates → render → E-SCRNet → select → finetune → localize, "
                        "resumable, with a report",
                        description="Run the whole method on a scene; each stage is skipped when its output is "
-                       "complete (see fastunc/pipeline.py). Writes RUN/report.md, report.json and figures/.")
+                       "complete (see fastunc/stages.py). Writes RUN/report.md, report.json and figures/.")
     p.add_argument("scene", nargs="?", default=None, metavar="SCENE", help="scene folder (or set scene in --config)")
     p.add_argument("--out", help="run folder (default runs/pipeline)")
     _common(p)

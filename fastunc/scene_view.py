@@ -45,7 +45,7 @@ from .io import atomic_save_npz, atomic_write_bytes, read_json
 
 __all__ = ["CloudConfig", "TrainingViews", "Candidates", "QueryEstimates", "Queries", "RunContents",
            "RUN_KINDS", "locate_run", "training_views", "load_candidates", "load_queries",
-           "load_run_contents", "write_ply", "read_ply_header", "register_cli"]
+           "load_run_contents", "view_hint", "write_ply", "read_ply_header", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -360,7 +360,7 @@ def load_queries(pipeline_run, downscale: int = 1) -> Queries | None:
     Ground truth and images come from the scene named in the localize reports (its frames at
     ``downscale``); estimates from each ``RUN/localize/<net>/poses.txt``.
     """
-    from .pipeline import NETS
+    from .stages import NETS
     from .poses import read_poses
     from .scene import load_scene
 
@@ -410,6 +410,15 @@ def load_run_contents(path, cfg: CloudConfig | None = None, *, progress: bool = 
     if where["pipeline"] is not None:
         contents.queries = load_queries(where["pipeline"], downscale=fcfg.downscale)
     return contents
+
+
+def view_hint(run) -> str:
+    """The line a finished run prints: the command that shows it in 3-D (and the install it needs)."""
+    import importlib.util
+    import shlex
+
+    need = "" if importlib.util.find_spec("viser") else "  (first: pip install \"fastunc[viewer]\")"
+    return f"in 3-D: fastunc view {shlex.quote(str(run))}{need}"
 
 
 # ----------------------------------------------------------------------------------------------

@@ -41,8 +41,8 @@ Two steps, on the output of ``fastunc render`` (a frames-layout folder with ``su
    ``color_var <= pixel_max_color_var``, ``depth_var <= pixel_max_depth_var``,
    ``opacity >= pixel_min_opacity`` and a valid depth — exactly the pixels finetuning keeps
    (defaults: the :class:`fastunc.scr_train.TrainConfig` thresholds).  The views are read by
-   :func:`fastunc.scr_train.load_render_views` (downscaled to the SCR net's training resolution) and
-   predicted by :func:`fastunc.scr_train.predict_frame`, the paths training and prediction use.
+   :func:`fastunc.scr_data.load_render_views` (downscaled to the SCR net's training resolution) and
+   predicted by :func:`fastunc.scr_predict.predict_frame`, the paths training and prediction use.
 
 3. **Keep k** by the policy: ``high`` (the paper's: highest scores, most information gain), ``low``
    (lowest scores, the paper's control) or ``random`` (uniform without replacement, seeded by
@@ -60,7 +60,7 @@ Output (default ``RENDER_DIR/selection-<policy>.json`` / ``.csv`` / ``.png``)::
     selection-<policy>.png   selected views: RGB | colour σ | depth σ | κ (0 = ignored) | epistemic
 
 The JSON is what finetuning takes: ``fastunc scr train SCENE --extra selection-high.json``
-(:func:`fastunc.scr_train.extra_source`) adds exactly the selected views, with κ weights.
+(:func:`fastunc.scr_data.extra_source`) adds exactly the selected views, with κ weights.
 """
 
 from __future__ import annotations
@@ -80,9 +80,10 @@ import numpy as np
 import torch
 
 from .io import atomic_write_json, atomic_write_png, atomic_write_text, read_json
-from .scr_train import (STRIDE, TrainConfig, load_checkpoint, load_render_views, predict_frame,
-                        uncertainty_preview)
 from .scene import load_scene
+from .scr_data import STRIDE, load_render_views
+from .scr_predict import load_checkpoint, predict_frame, uncertainty_preview
+from .scr_train import TrainConfig
 from .threads import torch_threads
 from .viz import colorize, hstack_panels
 
@@ -170,7 +171,7 @@ def prune_reasons(row: dict, cfg: SelectConfig) -> list[str]:
 def reliable_cells(weight_HW: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """[h, w] bool: output cells whose centre pixel ``(8i + 4, 8j + 4)`` has a nonzero training weight.
 
-    ``weight_HW`` is :attr:`fastunc.scr_train.ViewTargets.weight` (κ, 0 where the pixel is over a
+    ``weight_HW`` is :attr:`fastunc.scr_data.ViewTargets.weight` (κ, 0 where the pixel is over a
     threshold or has no valid depth); SCR training samples the targets at the same pixels.
     """
     h, w = hw

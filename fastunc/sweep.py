@@ -1,8 +1,8 @@
 """``fastunc sweep``: pipelines (and the paper-table rows) as units of work, run serially or as Ray tasks.
 
-A *unit* (:class:`Unit`) is one resumable piece of work and the units whose results it reads: a
-pipeline stage of one scene and seed (:func:`pipeline_units`), or a row of the paper tables for one
-seed (``scripts/reproduce_tables.py``).  A list of units is the whole definition of a sweep, and
+A *unit* (:class:`fastunc.units.Unit`) is one resumable piece of work and the units whose results it
+reads: a pipeline stage of one scene and seed (:func:`fastunc.units.pipeline_units`), or a row of the
+paper tables for one seed (``scripts/reproduce_tables.py``).  A list of units is the whole definition of a sweep, and
 :func:`run_units` runs that one list either
 
 - ``serial``: in list order, in this process: what fastunc always did, no Ray needed; or
@@ -44,70 +44,30 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
-import math
 import os
 import socket
 import sys
 import time
-import uuid
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from .io import atomic_write_json, atomic_write_text
+from .stages import DEMO_SETTINGS, STAGES, PipelineConfig, cli_settings, file_config
+from .units import MEMORY_GB, Unit, check_units, demo_scene_unit, pipeline_units, seed_settings
 
-__all__ = ["Unit", "ENGINES", "MEMORY_GB", "check_units", "run_units", "ray_available", "pipeline_units",
-           "seed_settings", "add_engine_args", "engine_options", "register_cli"]
+__all__ = ["ENGINES", "run_units", "ray_available", "start_ray", "Sweep", "sweep_markdown", "add_engine_args",
+           "engine_options", "register_cli"]
 
 log = logging.getLogger(__name__)
 
 ENGINES = ("auto", "ray", "serial", "local")
-#: Memory a pipeline stage reserves under Ray (GB): its peak RSS on RedKitchen at downscale 2
-#: (docs/BENCHMARKS.md: fit 1.8 GB, E-SCRNet training about 1 GB) with a margin.  Ray only counts
-#: reservations; a unit that needs more is not stopped, but a node is not filled past its memory.
-MEMORY_GB: dict[str, float] = {"scene": 1.0, "fit": 2.5, "candidates": 1.5, "render": 2.5, "scr": 1.5, "select": 2.0,
-                               "finetune": 2.0, "control": 1.5, "localize": 1.5, "report": 1.0}
 #: Object store of a local Ray: units pass small dicts; their data goes through the run folders.
 _OBJECT_STORE_BYTES = 200 * 2**20
 #: Tries of a local Ray start: Ray gives its processes 30 s to come up, which a machine busy with
 #: other work at a better nice level does not always grant (measured here at load 10-16 on 2 cores).
 _START_TRIES = 3
-
-
-@dataclass(frozen=True)
-class Unit:
-    """One unit of work: ``fn(*args, inputs)`` once the units named in ``deps`` are done.
-
-    ``inputs`` maps each dependency's name to its result.  ``fn`` must be a module-level function
-    (Ray ships it to workers) and its result small and picklable (it goes back to the driver).
-    """
-
-    name: str  # unique in its sweep
-    fn: Callable[..., Any]
-    args: tuple = ()
-    deps: tuple[str, ...] = ()  # names of units listed before this one
-    cpus: int = 1  # threads it runs on = CPUs it reserves under Ray
-    memory_gb: float = 1.0  # memory it reserves under Ray
-    grows: bool = False  # local engine: may take cores others free while it runs (fastunc.threads.follow_grant)
-
-
-def check_units(units: list[Unit]) -> None:
-    """Raise ValueError unless names are unique, every dependency comes earlier in the list (the
-    serial order is the list order) and every unit needs at least one CPU and some memory."""
-    seen: set[str] = set()
-    for u in units:
-        if u.name in seen:
-            raise ValueError(f"units: the name {u.name!r} is used twice")
-        missing = [d for d in u.deps if d not in seen]
-        if missing:
-            raise ValueError(f"units: {u.name!r} depends on {missing}, which are not listed before it")
-        if int(u.cpus) != u.cpus or u.cpus < 1:
-            raise ValueError(f"units: {u.name!r}: cpus must be a positive integer, got {u.cpus}")
-        if not u.memory_gb > 0:
-            raise ValueError(f"units: {u.name!r}: memory_gb must be > 0, got {u.memory_gb}")
-        seen.add(u.name)
 
 
 def _say(msg: str) -> None:
@@ -160,7 +120,7 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
     """Run every unit, each after its dependencies; returns ``{name: result}``.
 
     Args:
-        units: the sweep (see :func:`check_units`); serially they run in this order.
+        units: the sweep (see :func:`fastunc.units.check_units`); serially they run in this order.
         engine: ``"serial"``, ``"ray"`` or ``"auto"`` (Ray if installed, else serial; a local Ray that
             fails to start falls back to serial with a warning).
         address: a running Ray cluster to join (``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"``);
@@ -382,79 +342,6 @@ def _run_ray(units: list[Unit], on_done, progress, retries: int) -> dict[str, An
 
 
 # ----------------------------------------------------------------------------------------------
-# the pipeline's stages as units
-
-
-def _stage_unit(cfg, stage: str, redo: tuple[str, ...], invocation: str, progress, inputs: dict) -> dict:
-    from .pipeline import run_stage
-
-    ran = {r["stage"] for r in inputs.values() if isinstance(r, dict) and r.get("ran")}
-    t0 = time.perf_counter()
-    did = run_stage(cfg, stage, ran=ran, redo=redo, progress=progress, invocation=invocation)
-    return {"stage": stage, "ran": did, "seconds": time.perf_counter() - t0}
-
-
-def _report_unit(cfg, inputs: dict) -> dict:
-    from .pipeline import write_report
-
-    stages = [r for r in inputs.values() if isinstance(r, dict) and "stage" in r]
-    return write_report(cfg, {r["stage"] for r in stages if r.get("ran")},
-                        float(sum(r.get("seconds", 0.0) for r in stages)))
-
-
-def demo_scene_unit(run: str, progress, inputs: dict) -> dict:
-    """Unit: the demo scene in ``RUN/scene`` (generated if absent: :func:`fastunc.pipeline.ensure_demo_scene`)."""
-    from .pipeline import ensure_demo_scene
-
-    return {"stage": "scene", "ran": ensure_demo_scene(run, progress)}
-
-
-#: Pipeline stages whose thread count may grow while they run (torch training loops that call
-#: :func:`fastunc.threads.follow_grant`; Taichi fixes its threads when it starts).
-GROWING_STAGES = ("scr", "finetune", "control")
-
-
-def _stage_cpus(stage: str, configs: dict) -> int:
-    from .threads import num_threads, resolve_threads
-
-    c = configs[stage]
-    if stage in ("fit", "candidates", "render"):  # Taichi kernels: all the threads it is allowed
-        return num_threads()
-    if stage == "localize":
-        return max(resolve_threads(lc.threads) for lc in c.values())
-    return resolve_threads(c.threads) if c is not None else 1  # control off: a marker only
-
-
-def pipeline_units(cfg, *, prefix: str = "", after: tuple[str, ...] = (), redo: tuple[str, ...] = (),
-                   progress: Callable[[str], None] | None = None, invocation: str | None = None) -> list[Unit]:
-    """The stages of one pipeline run (:data:`fastunc.pipeline.STAGES`), then its report, as units.
-
-    Prepares the run folder (:func:`fastunc.pipeline.prepare_run`: validation, ``pipeline.json``).
-    Unit names are ``PREFIX + stage`` and ``PREFIX + "report"`` (the report unit's result is the report
-    dict); every unit also waits for the units in ``after`` (e.g. the one that makes the scene).
-    Each stage follows :func:`fastunc.pipeline.run_stage`'s rules, so a run folder resumes the same
-    whether it was started serially, by ``fastunc pipeline`` or here.
-    """
-    from .pipeline import STAGES, _say as pipeline_say, prepare_run, stage_configs
-
-    prepare_run(cfg, redo)
-    configs = stage_configs(cfg)
-    invocation = invocation or uuid.uuid4().hex
-    progress = progress or pipeline_say
-    units = [Unit(prefix + stage, _stage_unit, (cfg, stage, tuple(redo), invocation, progress),
-                  deps=tuple(after) + tuple(prefix + d for d in deps), cpus=_stage_cpus(stage, configs),
-                  memory_gb=MEMORY_GB[stage], grows=stage in GROWING_STAGES) for stage, deps in STAGES.items()]
-    units.append(Unit(prefix + "report", _report_unit, (cfg,), deps=tuple(after) + tuple(prefix + s for s in STAGES),
-                      memory_gb=MEMORY_GB["report"]))
-    return units
-
-
-def seed_settings(seed: int) -> dict:
-    """Pipeline settings that seed every stage that draws random numbers (finetuning inherits [scr]'s)."""
-    return {s: {"seed": int(seed)} for s in ("fit", "candidates", "scr", "select", "localize")}
-
-
-# ----------------------------------------------------------------------------------------------
 # fastunc sweep: scenes x seeds
 
 
@@ -571,19 +458,17 @@ def _scene_names(scenes: list[str]) -> dict[str, str]:
 
 
 def _sweep_cli(args) -> int:
-    from .pipeline import DEMO_SETTINGS, PipelineConfig, _file_config, _flags
-
     if args.seeds < 1:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     if bool(args.scenes) == bool(args.demo):
         raise ValueError("give SCENE folders or --demo (not both)")
     engine = engine_options(args)
-    file_cfg = _file_config(args.config)
+    file_cfg = file_config(args.config)
     bad = sorted({"scene", "out"} & set(file_cfg))
     if bad:
         raise ValueError(f"{args.config}: {bad} are set by the sweep (SCENE..., --out)")
     PipelineConfig.from_dict(file_cfg, where=args.config or "config")  # unknown keys fail here, naming the file
-    base = PipelineConfig().merged(DEMO_SETTINGS if args.demo else {}).merged(file_cfg).merged(_flags(args))
+    base = PipelineConfig().merged(DEMO_SETTINGS if args.demo else {}).merged(file_cfg).merged(cli_settings(args))
     out = Path(args.out)
     scenes = {"demo": str(out / "demo" / "scene")} if args.demo else _scene_names(args.scenes)
     sweep = Sweep(base, scenes, args.seeds, out, demo=args.demo)
@@ -597,8 +482,6 @@ def _sweep_cli(args) -> int:
 
 
 def register_cli(sub) -> None:
-    from .pipeline import STAGES
-
     p = sub.add_parser("sweep", help="the pipeline on several scenes x seeds, as Ray tasks (or serially), with a "
                        "table over seeds",
                        description="Run the pipeline on every SCENE with seeds 0..N-1 into OUT/<scene>/s<seed>/; "

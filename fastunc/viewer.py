@@ -41,7 +41,7 @@ import numpy as np
 from .scene_view import CloudConfig, RunContents, TrainingViews, add_cloud_args, cloud_config, load_run_contents
 
 __all__ = ["STATUS_COLORS", "REASON_COLORS", "COLOR_MODES", "point_colors", "point_heights", "cut_height",
-           "camera_panel", "error_color", "build_scene", "start_viewer", "view_hint", "register_cli"]
+           "camera_panel", "error_color", "build_scene", "start_viewer", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -349,15 +349,6 @@ def _query_summary(est) -> str:
             "green < 5 cm & 5°, orange < 10 cm & 10°, red beyond; red ground truth: not localized")
 
 
-def view_hint(run) -> str:
-    """The line a finished run prints: the command that shows it in 3-D (and the install it needs)."""
-    import importlib.util
-    import shlex
-
-    need = "" if importlib.util.find_spec("viser") else "  (first: pip install \"fastunc[viewer]\")"
-    return f"in 3-D: fastunc view {shlex.quote(str(run))}{need}"
-
-
 def start_viewer(run, *, host: str = "127.0.0.1", port: int = 8080, cloud: CloudConfig | None = None,
                  progress: bool = True):
     """Load ``run`` and serve it: returns ``(server, url, handles)``; the server runs in its own threads."""
@@ -375,10 +366,8 @@ def start_viewer(run, *, host: str = "127.0.0.1", port: int = 8080, cloud: Cloud
 def _cli(args) -> int:
     try:
         server, url, _ = start_viewer(args.run, host=args.host, port=args.port, cloud=cloud_config(args))
-    except RuntimeError as e:
-        from .cli import CLIError
-
-        raise CLIError(str(e)) from None
+    except RuntimeError as e:  # no viewer extra: a user error like the others (fastunc: error: ..., exit 2)
+        raise ValueError(str(e)) from None
     print(f"fastunc view: {Path(args.run)} at {url}  (on a remote machine: ssh -L {server.get_port()}:localhost:"
           f"{server.get_port()} HOST, then open it here; Ctrl-C stops)", flush=True)
     try:

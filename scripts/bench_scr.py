@@ -21,10 +21,12 @@ import sys
 import time
 from pathlib import Path
 
-from fastunc.localize import LocalizeConfig, run_localize
+from fastunc.localize import LocalizeConfig, learning_curve_point, run_localize
 from fastunc.io import atomic_write_json, atomic_write_text
 from fastunc.plots import plot_cdf
-from fastunc.scr_train import TrainConfig, load_checkpoint, load_frames, run_train
+from fastunc.scr_data import load_frames
+from fastunc.scr_predict import load_checkpoint
+from fastunc.scr_train import TrainConfig, run_train
 
 log = logging.getLogger("bench_scr")
 
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
                           lam=args.lam, steps=args.steps, minutes=args.minutes, threads=args.threads)
         t0 = time.perf_counter()
         if not (args.reuse and (run / "checkpoint.pt").exists()):
-            run_train(cfg)
+            run_train(cfg, curve_point=learning_curve_point)
         _, ck = load_checkpoint(run)
         results["train"][loss] = {"seconds": ck["train_seconds"], "wall_s": time.perf_counter() - t0,
                                   "steps": ck["step"], "n_views": ck["n_views"]}

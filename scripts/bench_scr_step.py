@@ -29,7 +29,8 @@ from fastunc.bench import machine_info
 from fastunc.evidential import evidential_loss
 from fastunc.scene import scene_bounds
 from fastunc.scr_net import NetConfig, SCRNet
-from fastunc.scr_train import SCRDataset, TrainConfig, frame_targets, load_frames, resolve_batch, resolve_precision
+from fastunc.scr_data import SCRDataset, frame_targets, load_frames
+from fastunc.scr_train import TrainConfig, resolve_batch, resolve_precision
 
 REDKITCHEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
 VARIANTS = (  # name, channels_last, bf16, compile, crop (side fraction; the batch grows by 1 / crop²)

@@ -4,7 +4,7 @@
     python scripts/bench_sweep.py --out runs/bench-sweep            # the demo pipeline, ~2 x 5 min
 
 Runs ``run_pipeline`` (the serial path, in this process) into ``OUT/serial`` and the same stages as
-Ray tasks (:func:`fastunc.sweep.pipeline_units` on a local Ray started and shut down inside the
+Ray tasks (:func:`fastunc.units.pipeline_units` on a local Ray started and shut down inside the
 timing) into ``OUT/ray``, on one scene (the demo scene by default, generated once into
 ``OUT/scene``, not timed).  Writes ``OUT/bench_sweep.json`` and ``OUT/bench_sweep.md``: wall times,
 Ray's start and shutdown, per-stage seconds on both paths (inside the worker for Ray) and the
@@ -24,8 +24,10 @@ import time
 from pathlib import Path
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.pipeline import DEMO_SETTINGS, STAGES, PipelineConfig, ensure_demo_scene, run_pipeline
-from fastunc.sweep import pipeline_units, ray_available, run_units, start_ray
+from fastunc.pipeline import run_pipeline
+from fastunc.stages import DEMO_SETTINGS, STAGES, PipelineConfig, ensure_demo_scene
+from fastunc.sweep import ray_available, run_units, start_ray
+from fastunc.units import pipeline_units
 
 
 def _say(msg: str) -> None:

@@ -45,13 +45,14 @@ from pathlib import Path
 import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.localize import LocalizeConfig, query_frames, run_localize
-from fastunc.pipeline import DEMO_SETTINGS, PipelineConfig, stage_configs
-from fastunc.scr_train import cycles, load_checkpoint, run_train
+from fastunc.localize import LocalizeConfig, learning_curve_point, query_frames, run_localize
+from fastunc.stages import DEMO_SETTINGS, PipelineConfig, stage_configs
+from fastunc.scr_predict import load_checkpoint
+from fastunc.scr_train import cycles, run_train
 from fastunc.select import run_select
-from fastunc.sweep import (MEMORY_GB, Unit, add_engine_args, demo_scene_unit, engine_options, pipeline_units,
-                           run_units)
+from fastunc.sweep import add_engine_args, engine_options, run_units
 from fastunc.threads import resolve_threads
+from fastunc.units import MEMORY_GB, Unit, demo_scene_unit, pipeline_units
 
 #: Pipeline settings for a real scene (7-Scenes-like, 640×480 at downscale 2): the pipeline's own defaults
 #: (U-NeRF 1200 steps with camera refinement and per-frame colour; 200 candidates, k = 100; E-SCRNet 3000
@@ -356,7 +357,7 @@ def train_once(tc, name: str) -> float | None:
     steps = " + ".join(str(n) for n in cycles(tc)) if tc.restarts is not None else f"{tc.steps} + auto restarts"
     _say(f"train {name} -> {tc.out} ({steps} steps, loss {tc.loss})")
     t0 = time.perf_counter()
-    run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()))
+    run_train(dataclasses.replace(tc, resume=(Path(tc.out) / "checkpoint.pt").is_file()), curve_point=learning_curve_point)
     seconds = time.perf_counter() - t0
     atomic_write_json(done, {"seconds": seconds})
     return seconds

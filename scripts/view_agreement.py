@@ -34,7 +34,7 @@ from fastunc.bench import machine_info
 from fastunc.geometry import color_agreement
 from fastunc.io import atomic_write_json
 from fastunc.scene import load_scene
-from fastunc.scr_train import extra_source, load_frames, nearest_frames
+from fastunc.scr_data import extra_source, load_frames, nearest_frames
 from fastunc.tsdf import fuse_tsdf
 
 

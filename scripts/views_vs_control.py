@@ -37,7 +37,8 @@ import numpy as np
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
 from fastunc.localize import LocalizeConfig, summarize_errors
 from fastunc.plots import COLORS
-from fastunc.scr_train import TrainConfig, load_checkpoint, plot_curves, read_curve
+from fastunc.scr_predict import load_checkpoint
+from fastunc.scr_train import TrainConfig, plot_curves, read_curve
 from fastunc.select import SelectConfig, run_select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

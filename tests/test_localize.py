@@ -19,8 +19,8 @@ from fastunc.localize import (
     select_correspondences,
     summarize_errors,
 )
-from fastunc.pipeline import PipelineConfig, stage_configs
-from fastunc.scr_train import frame_targets
+from fastunc.stages import PipelineConfig, stage_configs
+from fastunc.scr_data import frame_targets
 
 K = np.array([[262.5, 0, 160.0], [0, 262.5, 120.0], [0, 0, 1]])
 

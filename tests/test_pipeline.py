@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 from fastunc import pipeline as pl
+from fastunc import stages as sg
 from fastunc.cli import main
 from fastunc.demo_scene import make_demo_scene
-from fastunc.pipeline import PipelineConfig, run_pipeline
+from fastunc.pipeline import run_pipeline
 from fastunc.scr_train import SPARSE_RESTARTS
+from fastunc.stages import PipelineConfig
 
 TINY = {
     "every": 3,  # 4 of 12 training frames
@@ -54,12 +56,12 @@ def _status(report):
 def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     out = tmp_path / "run"
     lines = []
-    real_finetune = pl.STAGE_FUNCS["finetune"]
+    real_finetune = sg.STAGE_FUNCS["finetune"]
 
     def interrupted(tc, run):
         raise Boom("interrupted")
 
-    monkeypatch.setitem(pl.STAGE_FUNCS, "finetune", interrupted)
+    monkeypatch.setitem(sg.STAGE_FUNCS, "finetune", interrupted)
     with pytest.raises(Boom):
         run_pipeline(_cfg(scene, out), progress=lines.append)
     done = {p.stem for p in (out / "stages").glob("*.json") if not p.stem.endswith(".started")}
@@ -69,7 +71,7 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     stamps = {p: p.stat().st_mtime_ns for p in (fit_ckpt, out / "scr" / "checkpoint.pt",
                                                 out / "render" / "summary.json", out / "select" / "selection.json")}
 
-    monkeypatch.setitem(pl.STAGE_FUNCS, "finetune", real_finetune)
+    monkeypatch.setitem(sg.STAGE_FUNCS, "finetune", real_finetune)
     lines.clear()
     report = run_pipeline(_cfg(scene, out), progress=lines.append)
     assert _status(report) == {"fit": "skipped", "candidates": "skipped", "render": "skipped", "scr": "skipped",
@@ -137,17 +139,17 @@ def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp
 
     from fastunc.candidates import CandidateConfig
 
-    monkeypatch.setitem(pl.STAGE_FUNCS, "candidates", lambda cc, run: {"n": cc.n})
+    monkeypatch.setitem(sg.STAGE_FUNCS, "candidates", lambda cc, run: {"n": cc.n})
     cfg = _cfg(scene, tmp_path / "run")
-    pl.prepare_run(cfg)
+    sg.prepare_run(cfg)
     cc = CandidateConfig(n=6, seed=3)
-    assert pl.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=print)
+    assert sg.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=print)
     marker = json.loads((tmp_path / "run" / "stages" / "candidates.json").read_text())
     assert marker["resolved"]["n"] == 6 and marker["resolved"]["free_fraction"] == cc.free_fraction
 
     def skipped(cfg, cc):
         lines = []
-        assert not pl.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=lines.append)
+        assert not sg.run_stage(cfg, "candidates", configs={"candidates": cc}, progress=lines.append)
         (line,) = lines
         assert "complete, skipped" in line
         return line
@@ -159,15 +161,15 @@ def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp
     shutil.copytree(tmp_path / "run", tmp_path / "copy")
     copy = _cfg(scene, tmp_path / "copy")
     m = {"candidates": {"x": str(tmp_path / "run" / "fit")}}
-    assert pl._resolved(m, tmp_path / "run") == pl._resolved({"candidates": {"x": str(tmp_path / "copy" / "fit")}},
+    assert sg._resolved(m, tmp_path / "run") == sg._resolved({"candidates": {"x": str(tmp_path / "copy" / "fit")}},
                                                              tmp_path / "copy") == {"candidates.x": "RUN/fit"}
     assert "defaults" not in skipped(copy, cc)
     # a field added since (absent from the marker) is not a changed default
     added = json.loads((tmp_path / "run" / "stages" / "candidates.json").read_text())
-    assert pl._defaults_changed(added, {**added["resolved"], "new_field": 1}) == []
-    assert pl._defaults_changed(added, {**added["resolved"], "n": 7}) == ["n"]
+    assert sg._defaults_changed(added, {**added["resolved"], "new_field": 1}) == []
+    assert sg._defaults_changed(added, {**added["resolved"], "n": 7}) == ["n"]
     # a thread count is speed only
-    assert pl._resolved({"a": {"threads": 2, "b": 1}}, tmp_path) == {"a.b": 1}
+    assert sg._resolved({"a": {"threads": 2, "b": 1}}, tmp_path) == {"a.b": 1}
     # a marker written before markers recorded the config
     del marker["resolved"]
     (tmp_path / "run" / "stages" / "candidates.json").write_text(json.dumps(marker))
@@ -250,6 +252,6 @@ def test_demo_generates_its_scene_once_and_uses_demo_settings(tmp_path, monkeypa
     assert made == [out / "scene"]  # generated once, then reused
     cfg, kw = seen[-1]
     assert cfg.scene == str(out / "scene") and cfg.out == str(out) and cfg.k == 5
-    assert cfg.fit == pl.DEMO_SETTINGS["fit"] and cfg.scr == pl.DEMO_SETTINGS["scr"]
+    assert cfg.fit == sg.DEMO_SETTINGS["fit"] and cfg.scr == sg.DEMO_SETTINGS["scr"]
     assert seen[0][1]["ran_before"] == ("scene",) and kw["ran_before"] == ()
     assert "| model |" in capsys.readouterr().out

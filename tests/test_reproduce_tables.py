@@ -93,7 +93,7 @@ def test_tiny_run_end_to_end_then_resumes(scene, tmp_path, monkeypatch):
                  "random": 2, "noprune": 2, "scrnet": 1, "scrnet_all": 1}
     assert res["info"]["n_real"] == 4 and res["info"]["n_all"] == 12
     # the selected views reached finetuning: k = 3 extra views over the 4 real frames
-    from fastunc.scr_train import load_checkpoint
+    from fastunc.scr_predict import load_checkpoint
     assert int(load_checkpoint(out / "rows" / "low-s0")[1]["n_views"]) == 4 + 3
     assert int(load_checkpoint(out / "rows" / "control-s1")[1]["n_views"]) == 4
     md = (out / "tables.md").read_text()

@@ -17,7 +17,8 @@ from fastunc.demo_scene import make_demo_scene
 from fastunc.fit import load_run
 from fastunc.geometry import project
 from fastunc.io import read_json
-from fastunc.pipeline import PipelineConfig, run_pipeline
+from fastunc.pipeline import run_pipeline
+from fastunc.stages import PipelineConfig
 from fastunc.poses import read_pose_matrix
 from fastunc.scene import load_scene
 from fastunc import scene_view as sv

@@ -13,25 +13,20 @@ from fastunc import cli
 import fastunc.scr_train as st
 from fastunc.demo_scene import make_demo_scene
 from fastunc.evidential import kappa_from_variance
-from fastunc.localize import LocalizeConfig, run_localize
+from fastunc.localize import LocalizeConfig, learning_curve_point, run_localize
 from fastunc.scene import load_scene
 from fastunc.scr_net import NetConfig, SCRNet, count_macs, count_params
-from fastunc.scr_train import (
-    PredictConfig,
-    SCRDataset,
-    TrainConfig,
-    ViewTargets,
-    frame_targets,
-    load_checkpoint,
-    load_render_views,
-    predict_frame,
-    run_predict,
-    run_train,
-    save_checkpoint,
-)
+from fastunc.scr_data import SCRDataset, ViewTargets, frame_targets, load_render_views
+from fastunc.scr_predict import PredictConfig, load_checkpoint, predict_frame, run_predict, save_checkpoint
+from fastunc.scr_train import TrainConfig
 
 TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10,
             restart=0.0, restarts=1)  # one LR cycle unless a test asks for the warm restart(s)
+
+
+def run_train(cfg, curve_point=learning_curve_point):
+    """As the CLI and the pipeline train: the learning curve scored by localizing the eval split."""
+    return st.run_train(cfg, curve_point)
 
 
 @pytest.fixture(scope="module")
@@ -365,6 +360,8 @@ def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
     # steps: resolve_restarts); with --init one cycle, unless told
     tc = ckpt["train_config"]
     assert (tc["restart"], tc["restarts"], ckpt["step"]) == (TrainConfig(scene="").restart, st.SPARSE_RESTARTS, 3 + 2 * 2)
+    # the CLI hands the trainer the localizer's scorer: a curve point at step 0 and every step (7 // 10 -> 1)
+    assert [p["step"] for p in st.read_curve(run)] == list(range(8))
     small = ["--loss", "l1", "--steps", "2", "--every", "4", "--downscale", "1", "--batch-size", "2"]
     assert cli.main(["scr", "train", str(demo), "--out", str(tmp_path / "ft"), "--init", str(run), *small]) == 0
     assert load_checkpoint(tmp_path / "ft")[1]["step"] == 2
@@ -382,10 +379,10 @@ def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
 
 
 def test_batch_order_keeps_a_real_share_and_cycles_each_source():
-    from fastunc.scr_train import _BatchOrder
+    from fastunc.scr_data import BatchOrder
 
     rng = np.random.default_rng(0)
-    bo = _BatchOrder(n_real=5, n_extra=20, batch_size=8, real_fraction=0.5)
+    bo = BatchOrder(n_real=5, n_extra=20, batch_size=8, real_fraction=0.5)
     batches = [bo.next(rng) for _ in range(10)]
     for b in batches:
         assert len(b) == 8 and (b < 5).sum() == 4 and ((b >= 5) & (b < 25)).sum() == 4
@@ -394,7 +391,7 @@ def test_batch_order_keeps_a_real_share_and_cycles_each_source():
     rendered = np.concatenate([b[b >= 5] for b in batches])
     np.testing.assert_array_equal(np.bincount(rendered - 5, minlength=20), [2] * 20)
     # no rendered views, or real_fraction 0: one pool, every index once per epoch
-    for bo in (_BatchOrder(12, 0, 4, 0.5), _BatchOrder(6, 6, 4, 0.0)):
+    for bo in (BatchOrder(12, 0, 4, 0.5), BatchOrder(6, 6, 4, 0.0)):
         idx = np.concatenate([bo.next(rng) for _ in range(3)])
         np.testing.assert_array_equal(np.sort(idx), np.arange(12))
 
@@ -408,6 +405,12 @@ def test_learning_curve_is_logged(trained):
         assert np.isfinite(p["coord_l1_m"]) and p["median_t_cm"] > 0
     assert pts[-1]["coord_l1_m"] < pts[0]["coord_l1_m"]  # the test-split coordinates improve with training
     assert all(b["seconds"] >= a["seconds"] for a, b in zip(pts, pts[1:]))
+
+
+def test_no_learning_curve_without_a_scorer(demo, tmp_path):
+    run = tmp_path / "plain"
+    st.run_train(TrainConfig(scene=str(demo), out=str(run), steps=2, seed=0, **TINY))  # eval_split "test", no scorer
+    assert (run / "checkpoint.pt").is_file() and not (run / "curve.jsonl").exists()
 
 
 def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
@@ -503,7 +506,7 @@ def test_rendered_views_take_their_coordinates_from_the_tsdf(demo, tmp_path):
 
 def test_rendered_views_colour_is_checked_against_the_nearest_real_frames(demo, tmp_path):
     from fastunc.geometry import color_agreement
-    from fastunc.scr_train import nearest_frames
+    from fastunc.scr_data import nearest_frames
 
     sc = _write_render_dir(demo, tmp_path / "render")
     names = {fr.name for fr in sc.frames}

@@ -17,7 +17,8 @@ from fastunc import select as sel
 from fastunc.cli import main
 from fastunc.io import atomic_save_npz, atomic_write_json, atomic_write_png, atomic_write_text
 from fastunc.render_views import depth_to_png_mm, view_stats
-from fastunc.scr_train import TrainConfig, extra_source, load_render_views
+from fastunc.scr_data import extra_source, load_render_views
+from fastunc.scr_train import TrainConfig
 from fastunc.select import SelectConfig, choose_views, prune_reasons, reliable_cells, run_select, view_score
 
 H, W = 24, 32  # 3 x 4 output cells

@@ -14,8 +14,9 @@ import pytest
 from fastunc import sweep as sw
 from fastunc.cli import main
 from fastunc.demo_scene import make_demo_scene
-from fastunc.pipeline import STAGES, PipelineConfig
-from fastunc.sweep import Unit, check_units, run_units
+from fastunc.stages import STAGES, PipelineConfig
+from fastunc.sweep import run_units
+from fastunc.units import MEMORY_GB, Unit, check_units
 from test_pipeline import TINY
 
 needs_ray = pytest.mark.skipif(not sw.ray_available(), reason="Ray is not installed (pip install 'fastunc[cluster]')")
@@ -146,7 +147,7 @@ def test_pipeline_units_follow_the_stages_and_seed_every_stage(scene, tmp_path):
     by = {u.name: u for u in units}
     assert by["b/s1/select"].deps == ("b/s1/render", "b/s1/scr")
     assert by["a/s0/report"].deps == tuple(f"a/s0/{st}" for st in STAGES)
-    assert by["a/s0/scr"].cpus == TINY["scr"]["threads"] and by["a/s0/fit"].memory_gb == sw.MEMORY_GB["fit"]
+    assert by["a/s0/scr"].cpus == TINY["scr"]["threads"] and by["a/s0/fit"].memory_gb == MEMORY_GB["fit"]
     cfg = s.configs[("b", 1)]
     assert cfg.out == str(tmp_path / "sw" / "b" / "s1") and cfg.fit["seed"] == cfg.scr["seed"] == cfg.select["seed"] == 1
     assert cfg.fit["iters"] == TINY["fit"]["iters"]  # the base settings are kept under the seed
