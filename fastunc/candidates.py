@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .geometry import check_intrinsics, check_pose, look_at, pixel_rays, quat_to_rotmat, scale_intrinsics
+from .geometry import check_intrinsics, check_pose, look_at, pixel_rays, quat_to_rotmat, scale_intrinsics, scene_up
 from .io import atomic_write_json
 from .kernels import OccupancyGrid, march_rays
 from .poses import write_poses
@@ -53,7 +53,7 @@ from .poses import write_poses
 log = logging.getLogger(__name__)
 
 __all__ = ["CandidateConfig", "CandidateSet", "make_candidates", "run_candidates", "reject_reasons", "in_bounds",
-           "scene_up", "REJECT_REASONS"]
+           "REJECT_REASONS"]
 
 REJECT_REASONS = ("out_of_bounds", "inside_geometry", "looks_at_nothing", "too_close")
 
@@ -120,16 +120,6 @@ def in_bounds(centres: np.ndarray, aabb, margin: float = 0.0) -> np.ndarray:
     aabb = np.asarray(aabb, dtype=np.float64).reshape(6)
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     return np.all((c >= aabb[:3] + margin) & (c <= aabb[3:] - margin), axis=1)
-
-
-def scene_up(train_c2w: np.ndarray) -> np.ndarray:
-    """[3] unit world "up" estimated from camera-to-world poses [N, 4, 4]: the mean of the cameras'
-    ``-y`` axes (OpenCV y points down in the image; hand-held and robot cameras are mostly upright)."""
-    up = -np.asarray(train_c2w, dtype=np.float64)[:, :3, 1].mean(0)
-    n = np.linalg.norm(up)
-    if n < 1e-6:
-        raise ValueError("scene_up: the training cameras have no consistent up direction")
-    return up / n
 
 
 def _random_unit(rng: np.random.Generator, n: int) -> np.ndarray:

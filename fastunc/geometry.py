@@ -46,6 +46,7 @@ __all__ = [
     "rotation_error_deg",
     "translation_error",
     "pose_errors",
+    "scene_up",
 ]
 
 # Default tolerance on ||R^T R - I||_F for accepting (and re-orthonormalising) a rotation.
@@ -595,3 +596,13 @@ def translation_error(c2w_est, c2w_gt) -> np.ndarray:
 def pose_errors(c2w_est, c2w_gt) -> tuple[np.ndarray, np.ndarray]:
     """``(rotation error in degrees, translation error in metres)`` for poses [..., 4, 4]."""
     return rotation_error_deg(c2w_est, c2w_gt), translation_error(c2w_est, c2w_gt)
+
+
+def scene_up(train_c2w: np.ndarray) -> np.ndarray:
+    """[3] unit world "up" estimated from camera-to-world poses [N, 4, 4]: the mean of the cameras'
+    ``-y`` axes (OpenCV y points down in the image; hand-held and robot cameras are mostly upright)."""
+    up = -np.asarray(train_c2w, dtype=np.float64)[:, :3, 1].mean(0)
+    n = np.linalg.norm(up)
+    if n < 1e-6:
+        raise ValueError("scene_up: the training cameras have no consistent up direction")
+    return up / n

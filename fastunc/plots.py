@@ -208,7 +208,7 @@ def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, o
         c2w_gt, c2w_est: [N, 4, 4] camera-to-world poses (metres); only the centres are drawn.
         ok: [N] bool, queries with an estimate (the others' estimates are not drawn).
         up: [3] world up direction to draw vertically (default: the ground-truth cameras' up,
-            :func:`fastunc.candidates.scene_up`; world +z if they have none).
+            :func:`fastunc.geometry.scene_up`; world +z if they have none).
         title: axes title.
     """
     from matplotlib.ticker import MaxNLocator
@@ -219,7 +219,7 @@ def plot_trajectory(path: str | Path, c2w_gt: np.ndarray, c2w_est: np.ndarray, o
     if not (len(gt) == len(est) == len(ok)):
         raise ValueError(f"plot_trajectory: {len(gt)} ground-truth poses, {len(est)} estimates, {len(ok)} flags")
     if up is None and len(gt):
-        from .candidates import scene_up
+        from .geometry import scene_up
 
         try:
             up = scene_up(c2w_gt)

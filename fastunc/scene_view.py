@@ -14,7 +14,7 @@ From it :func:`load_run_contents` gathers, reusing each stage's own files:
   pixel with opacity ``>= min_opacity`` is back-projected from its rendered z-depth
   (:func:`fastunc.geometry.backproject`) and carries its rendered RGB, colour σ (square root of the
   rendered colour variance, [0, 1] RGB units) and depth σ (of the z-depth, m).  The renders are
-  cached in ``FIT/cloud.npz`` (recomputed when the checkpoint's iteration or a setting changes);
+  cached in ``FIT/cloud.npz`` (recomputed when the checkpoint file or a setting changes);
 * the **training cameras** (the checkpoint's ``train_frames`` of the fit's scene);
 * the **candidate views** of the render folder with, when a selection exists, their status
   (``selected`` / ``scored`` / ``pruned``), pruning reason, score and rank (``fastunc select``'s
@@ -81,7 +81,8 @@ class TrainingViews:
     resized, ``color_var`` [V, h, w] and ``depth_var`` [V, h, w] (m², of the z-depth), ``depth``
     [V, h, w] (rendered z-depth, m), ``opacity`` [V, h, w].  Per point (``N``): ``points`` [N, 3]
     float32 (world, m), ``point_rgb`` [N, 3] uint8, ``color_sigma`` [N], ``depth_sigma`` [N] (m),
-    ``point_view`` [N] int32 (index into the views).
+    ``point_view`` [N] int32 (index into the views).  Of the fit: ``aabb`` [6] float64 its scene box
+    (min xyz, max xyz) and ``downscale`` the image downscale it was fitted at.
     """
 
     names: list[str]
@@ -98,6 +99,8 @@ class TrainingViews:
     color_sigma: np.ndarray
     depth_sigma: np.ndarray
     point_view: np.ndarray
+    aabb: np.ndarray
+    downscale: int
 
     @property
     def hw(self) -> tuple[int, int]:
@@ -136,13 +139,15 @@ class Candidates:
 @dataclass
 class QueryEstimates:
     """One localized net's output for the queries: ``ok`` [Q] bool, ``c2w`` [Q, 4, 4] (NaN where not
-    localized), ``t_err_m`` [Q], ``r_err_deg`` [Q] (``inf`` where not localized)."""
+    localized), ``t_err_m`` [Q], ``r_err_deg`` [Q] (``inf`` where not localized), and ``summary``, the
+    localize report's (:func:`fastunc.localize.summarize_errors` of those errors, with its timings)."""
 
     label: str
     ok: np.ndarray
     c2w: np.ndarray
     t_err_m: np.ndarray
     r_err_deg: np.ndarray
+    summary: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -159,15 +164,14 @@ class Queries:
 
 @dataclass
 class RunContents:
-    """Everything :mod:`fastunc.viewer` shows; ``up`` [3] is the world up (training cameras' mean up),
-    ``aabb`` [6] the fit's scene box (min xyz, max xyz)."""
+    """Everything :mod:`fastunc.viewer` shows; ``up`` [3] is the world up (training cameras' mean up;
+    the fit's scene box is ``train.aabb``)."""
 
     kind: str
     root: Path
     fit_run: Path
     train: TrainingViews
     up: np.ndarray
-    aabb: np.ndarray
     candidates: Candidates | None = None
     queries: Queries | None = None
 
@@ -227,37 +231,42 @@ def _selection_in(p: Path) -> Path | None:
 # the fit: training views and the point cloud
 
 
-def training_views(fit_run, cfg: CloudConfig | None = None, *, progress: bool = True, cache: bool = True,
-                   loaded: tuple | None = None) -> TrainingViews:
+def training_views(fit_run, cfg: CloudConfig | None = None, *, progress: bool = True,
+                   cache: bool = True) -> TrainingViews:
     """Render the fit's training views small and make the point cloud (module docstring).
 
-    Reads ``FIT/cloud.npz`` when it was made from the same checkpoint iteration and settings, and
-    writes it otherwise (``cache=False``: neither).  ``loaded``: the run's
-    :func:`fastunc.fit.load_run` tuple, if the caller has it.
+    Reads ``FIT/cloud.npz`` when it was made from this checkpoint file (same size and modification
+    time: a refit or resumed fit rewrites it) with the same settings, without loading the fit (no
+    torch, no Taichi: what lets ``fastunc view`` start in seconds); renders and writes it otherwise
+    (``cache=False``: neither).
     """
-    from .fit import load_run
-
     cfg = (cfg or CloudConfig()).validate()
     fit_run = Path(fit_run)
-    model, grid, fcfg, ck = loaded if loaded is not None else load_run(fit_run)
-    for key in ("train_frames", "K", "image_hw"):
-        if key not in ck:
-            raise ValueError(f"{fit_run}: checkpoint lacks {key!r} (made by an older fastunc fit); refit the run")
-    meta = {"iteration": int(ck["iteration"]), **asdict(cfg)}
+    ck_path = fit_run / "checkpoint.pt"
+    meta = None
+    if ck_path.is_file():
+        st = ck_path.stat()
+        meta = {"checkpoint": {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns}, **asdict(cfg)}
     cache_path = fit_run / CLOUD_CACHE
-    if cache and cache_path.is_file():
+    if cache and meta is not None and cache_path.is_file():
         tv = _read_cache(cache_path, meta)
         if tv is not None:
             return tv
+    from .fit import load_run
+
+    model, grid, fcfg, ck = load_run(fit_run)
+    for key in ("train_frames", "K", "image_hw"):
+        if key not in ck:
+            raise ValueError(f"{fit_run}: checkpoint lacks {key!r} (made by an older fastunc fit); refit the run")
     tv = _render_training(model, grid, fcfg, ck, cfg, progress)
     if cache:
         atomic_save_npz(cache_path, meta=np.array(json.dumps(meta, sort_keys=True)), names=np.array(tv.names),
-                        **{k: getattr(tv, k) for k in _ARRAYS})
+                        downscale=np.array(tv.downscale), **{k: getattr(tv, k) for k in _ARRAYS})
     return tv
 
 
 _ARRAYS = ("c2w", "K", "rgb", "gt_rgb", "color_var", "depth_var", "depth", "opacity", "points", "point_rgb",
-           "color_sigma", "depth_sigma", "point_view")
+           "color_sigma", "depth_sigma", "point_view", "aabb")
 
 
 def _read_cache(path: Path, meta: dict) -> TrainingViews | None:
@@ -265,7 +274,8 @@ def _read_cache(path: Path, meta: dict) -> TrainingViews | None:
         with np.load(path) as z:
             if json.loads(str(z["meta"])) != json.loads(json.dumps(meta, sort_keys=True)):
                 return None
-            return TrainingViews(names=[str(n) for n in z["names"]], **{k: z[k] for k in _ARRAYS})
+            return TrainingViews(names=[str(n) for n in z["names"]], downscale=int(z["downscale"]),
+                                 **{k: z[k] for k in _ARRAYS})
     except (OSError, KeyError, ValueError) as e:  # an unreadable or older cache is rebuilt
         log.info("%s: rebuilding the point-cloud cache (%s)", path, e)
         return None
@@ -316,7 +326,8 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
              for k, v in maps.items()}
     return TrainingViews(names=[fr.name for fr in frames], c2w=c2w, K=K,
                          **stack, points=points, point_rgb=point_rgb, color_sigma=color_sigma,
-                         depth_sigma=depth_sigma, point_view=point_view)
+                         depth_sigma=depth_sigma, point_view=point_view,
+                         aabb=np.asarray(grid.aabb, np.float64).reshape(6), downscale=int(fcfg.downscale))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -385,30 +396,26 @@ def load_queries(pipeline_run, downscale: int = 1) -> Queries | None:
         q.nets[net] = QueryEstimates(
             label=NETS[net][1], ok=np.array([bool(r.get("ok")) for r in rows]) & np.isfinite(est[:, 0, 0]), c2w=est,
             t_err_m=np.array([float(r.get("t_err_m", math.inf)) for r in rows]),
-            r_err_deg=np.array([float(r.get("r_err_deg", math.inf)) for r in rows]))
+            r_err_deg=np.array([float(r.get("r_err_deg", math.inf)) for r in rows]), summary=dict(rep["summary"]))
     return q
 
 
 def load_run_contents(path, cfg: CloudConfig | None = None, *, progress: bool = True) -> RunContents:
     """Everything of a fit, render, select or pipeline folder that the viewer shows (module docstring)."""
-    from .candidates import scene_up
-    from .fit import load_run
+    from .geometry import scene_up
 
     where = locate_run(path)
     fit_run = Path(where["fit"])
-    loaded = load_run(fit_run)
-    _, grid, fcfg, _ = loaded
-    train = training_views(fit_run, cfg, progress=progress, loaded=loaded)
+    train = training_views(fit_run, cfg, progress=progress)
     try:
         up = scene_up(train.c2w)
     except ValueError:
         up = np.array([0.0, 0.0, 1.0])
-    contents = RunContents(kind=where["kind"], root=Path(where["root"]), fit_run=fit_run, train=train, up=up,
-                           aabb=np.asarray(grid.aabb, np.float64).reshape(6))
+    contents = RunContents(kind=where["kind"], root=Path(where["root"]), fit_run=fit_run, train=train, up=up)
     if where["render"] is not None:
         contents.candidates = load_candidates(where["render"], where["selection"])
     if where["pipeline"] is not None:
-        contents.queries = load_queries(where["pipeline"], downscale=fcfg.downscale)
+        contents.queries = load_queries(where["pipeline"], downscale=train.downscale)
     return contents
 
 

@@ -178,7 +178,7 @@ def cut_height(contents: RunContents) -> tuple[float, float, float]:
 
 def _initial_camera(contents: RunContents) -> tuple[np.ndarray, np.ndarray]:
     """A view from above and behind the training cameras: ``(position, look_at)``."""
-    lo, hi = contents.aabb[:3], contents.aabb[3:]
+    lo, hi = contents.train.aabb[:3], contents.train.aabb[3:]
     centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     up = contents.up
     fwd = contents.train.c2w[:, :3, 2].mean(0) if len(contents.train.c2w) else np.array([1.0, 0.0, 0.0])
@@ -189,7 +189,7 @@ def _initial_camera(contents: RunContents) -> tuple[np.ndarray, np.ndarray]:
 
 def build_scene(server, contents: RunContents) -> dict:
     """Fill a ``viser.ViserServer`` with ``contents``; returns the handles by name (for tests)."""
-    lo, hi = contents.aabb[:3], contents.aabb[3:]
+    lo, hi = contents.train.aabb[:3], contents.train.aabb[3:]
     diag = float(np.linalg.norm(hi - lo))
     scale = 0.035 * diag  # frustum size
     sc, gui = server.scene, server.gui
@@ -341,9 +341,7 @@ def _candidate_legend(c) -> str:
 
 
 def _query_summary(est) -> str:
-    from .localize import summarize_errors
-
-    s = summarize_errors(est.t_err_m, est.r_err_deg)
+    s = est.summary
     return (f"{est.label}: {int(est.ok.sum())}/{len(est.ok)} localized, median {s['median_t_cm']:.1f} cm, "
             f"{s['median_r_deg']:.2f}°; {s['acc_5cm_5deg']:.0f} % under 5 cm, 5°  \n"
             "green < 5 cm & 5°, orange < 10 cm & 10°, red beyond; red ground truth: not localized")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from fastunc.candidates import CandidateConfig, in_bounds, make_candidates, reject_reasons, scene_up
-from fastunc.geometry import look_at
+from fastunc.candidates import CandidateConfig, in_bounds, make_candidates, reject_reasons
+from fastunc.geometry import look_at, scene_up
 from fastunc.kernels import OccupancyGrid
 
 K = np.array([[30.0, 0.0, 20.0], [0.0, 30.0, 15.0], [0.0, 0.0, 1.0]])

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 import fastunc
-from fastunc.cli import COMMAND_MODULES, build_parser, main
+from fastunc.cli import COMMANDS, build_parser, main
 
 
 def test_version_and_help(capsys):
@@ -19,12 +19,25 @@ def test_version_and_help(capsys):
         assert cmd in out
 
 
+def _commands(parser) -> dict:
+    return next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction").choices
+
+
 def test_every_command_has_help():
-    parser = build_parser()
-    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
-    assert len(sub.choices) >= len(COMMAND_MODULES)
-    for name, p in sub.choices.items():
+    choices = _commands(build_parser())
+    assert list(choices) == list(COMMANDS)  # every module registers exactly the commands listed for it, in order
+    for name, p in choices.items():
         assert p.format_help().startswith("usage: fastunc " + name)
+
+
+def test_a_command_builds_only_its_own_parser():
+    for cmd, module in COMMANDS.items():
+        assert set(_commands(build_parser(cmd))) == {c for c, m in COMMANDS.items() if m == module}
+    # `fastunc view` starts without torch and Taichi (they are most of the other commands' import time)
+    code = ("import sys; from fastunc.cli import build_parser; build_parser('view'); "
+            "print(sorted(m for m in ('torch', 'taichi', 'matplotlib') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stderr
 
 
 def test_errors_are_clear_and_exit_2(tmp_path, capsys):

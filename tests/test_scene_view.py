@@ -3,6 +3,7 @@ geometry and cache, candidates and queries read from the stage files, the PLY ro
 as the independent reader), the camera panels, and the viewer page in headless Chromium."""
 
 import importlib.util
+import os
 import socket
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from fastunc.demo_scene import make_demo_scene
 from fastunc.fit import load_run
 from fastunc.geometry import project
 from fastunc.io import read_json
+from fastunc.localize import summarize_errors
 from fastunc.pipeline import run_pipeline
 from fastunc.stages import PipelineConfig
 from fastunc.poses import read_pose_matrix
@@ -79,8 +81,23 @@ def test_cloud_points_lie_on_the_rendered_depth_and_are_cached(run, monkeypatch)
     import fastunc.unerf as unerf
 
     monkeypatch.setattr(unerf, "render_image", lambda *a, **k: pytest.fail("rendered despite the cache"))
-    again = sv.training_views(run / "fit", CLOUD, progress=False)
+    import fastunc.fit as fit
+
+    real_load_run = fit.load_run
+    monkeypatch.setattr(fit, "load_run", lambda *a, **k: pytest.fail("loaded the fit despite the cache"))
+    again = sv.training_views(run / "fit", CLOUD, progress=False)  # neither loads nor renders the fit
     assert np.array_equal(again.points, tv.points) and again.names == tv.names
+    assert np.array_equal(again.aabb, np.asarray(real_load_run(run / "fit")[1].aabb, np.float64).reshape(6))
+    assert again.downscale == read_json(run / "fit" / "config.json")["downscale"]
+    monkeypatch.setattr(fit, "load_run", real_load_run)
+    ck = run / "fit" / "checkpoint.pt"  # a refit (or resumed fit) rewrites the checkpoint: rendered again
+    st = ck.stat()
+    os.utime(ck, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    try:
+        with pytest.raises(pytest.fail.Exception, match="rendered despite the cache"):
+            sv.training_views(run / "fit", CLOUD, progress=False)
+    finally:
+        os.utime(ck, ns=(st.st_atime_ns, st.st_mtime_ns))
     with pytest.raises(pytest.fail.Exception, match="rendered despite the cache"):
         sv.training_views(run / "fit", sv.CloudConfig(max_views=2, max_side=32), progress=False)
     with pytest.raises(ValueError, match="max_side"):
@@ -107,6 +124,8 @@ def test_candidates_and_queries_come_from_the_stage_files(run):
         frames = read_json(run / "localize" / net / "report.json")["frames"]
         assert est.ok.tolist() == [bool(f["ok"]) for f in frames]
         assert np.isfinite(est.c2w[est.ok]).all() and np.isnan(est.c2w[~est.ok]).all()
+        s = summarize_errors(est.t_err_m, est.r_err_deg)  # the report's summary is that of these errors
+        np.testing.assert_equal({k: est.summary[k] for k in s}, s)
 
 
 def test_export_ply_round_trip(run, tmp_path, capsys):
