@@ -74,7 +74,6 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     return report
 
 
-
 # ----------------------------------------------------------------------------------------------
 # demo
 
@@ -92,7 +91,6 @@ def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[
     cfg.validate()  # bad settings fail before minutes of work
     ran = ("scene",) if ensure_demo_scene(run, progress) else ()
     return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran, engine=engine)
-
 
 
 # ----------------------------------------------------------------------------------------------

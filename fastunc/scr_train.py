@@ -158,8 +158,6 @@ def _coord_spread(views: list[ViewTargets]) -> float:
     return float(max(np.sqrt(np.mean(pts.astype(np.float64) ** 2)), 1e-3))
 
 
-
-
 def _eval_frames(cfg: TrainConfig) -> list:
     """The learning curve's frames: ``cfg.eval_frames`` evenly spaced of ``cfg.eval_split`` (none if
     the split is off or the scene has no such split)."""
@@ -170,8 +168,6 @@ def _eval_frames(cfg: TrainConfig) -> list:
     except ValueError as e:  # no such split, or no frame with valid depth
         log.info("learning curve off: %s", e)
         return []
-
-
 
 
 def read_curve(run: str | Path) -> list[dict]:

@@ -107,8 +107,6 @@ NETS = {"real": ("scr", "E-SCRNet"), "control": ("control", "E-SCRNet finetuned,
         "finetuned": ("finetune", "E-SCRNet finetuned")}
 
 
-
-
 @dataclass
 class PipelineConfig:
     """``fastunc pipeline``: top-level settings and one dict of stage-config fields per stage."""
@@ -272,7 +270,6 @@ def _defaults_changed(marker: dict, resolved: dict) -> list[str]:
     return sorted(k for k in set(then) & set(resolved) if then[k] != resolved[k])
 
 
-
 # ----------------------------------------------------------------------------------------------
 # stages: each takes (stage config, run folder) and returns a small JSON-able summary
 
@@ -284,7 +281,6 @@ def _stage_fit(fc, run: Path) -> dict:
     return {"iters": s["iters"], "train_seconds": s["train_seconds"], "train_frames": s["train_frames"],
             "image_hw": s["image_hw"], "psnr": s["final"].get("psnr"), "depth_mae_m": s["final"].get("depth_mae_m"),
             "appearance": fc.appearance, "pose_refinement": s.get("pose_refinement")}
-
 
 
 def _stage_candidates(cc, run: Path) -> dict:
@@ -342,7 +338,6 @@ STAGE_FUNCS: dict[str, Callable] = {
     "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_train,
     "select": _stage_select, "finetune": _stage_train, "control": _stage_control, "localize": _stage_localize,
 }
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -458,7 +453,6 @@ def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, r
     return True
 
 
-
 # ----------------------------------------------------------------------------------------------
 # the demo and config files
 
@@ -486,7 +480,6 @@ DEMO_SETTINGS: dict = {
 }
 
 
-
 def ensure_demo_scene(run, progress: Callable[[str], None] = say) -> bool:
     """Generate the demo scene into ``RUN/scene`` unless it is there (marker ``stages/scene.json``);
     True if it was generated."""
@@ -502,7 +495,6 @@ def ensure_demo_scene(run, progress: Callable[[str], None] = say) -> bool:
     make_demo_scene(scene)
     atomic_write_json(marker_path(run, "scene"), {"stage": "scene", "seconds": time.perf_counter() - t0})
     return True
-
 
 
 def file_config(path: str | None) -> dict:

@@ -61,7 +61,6 @@ def check_units(units: list[Unit]) -> None:
         seen.add(u.name)
 
 
-
 def _stage_unit(cfg, stage: str, redo: tuple[str, ...], invocation: str, progress, inputs: dict) -> dict:
     ran = {r["stage"] for r in inputs.values() if isinstance(r, dict) and r.get("ran")}
     t0 = time.perf_counter()
