@@ -60,11 +60,12 @@ from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ra
 from .poses import read_matrix, read_pose_matrix, write_poses
 from .progress import progress_bar
 from .scene import evenly_spaced, load_scene, load_spaced, read_depth, read_rgb, split_names
-from .scr_train import STRIDE, extra_source, load_checkpoint, load_frames, predict_frame
+from .scr_data import STRIDE, extra_source, load_frames
+from .scr_predict import load_checkpoint, predict_frame
 from .threads import torch_threads
 
 __all__ = ["LocalizeConfig", "Localizer", "PoseEstimate", "resolve_map", "expand_queries", "query_frames",
-           "summarize_errors", "localize_frames", "run_localize", "register_cli"]
+           "summarize_errors", "localize_frames", "learning_curve_point", "run_localize", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -571,6 +572,21 @@ def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig, *, progress: b
     return [loc.frame_record(fr, uncertainty=False)
             for fr in progress_bar(frames, desc=f"localize ({cfg.mode}, {cfg.solver})", unit="query",
                                    disable=not progress)]
+
+
+def learning_curve_point(net, center, frames) -> dict:
+    """One point of a training's learning curve (:data:`fastunc.scr_train.CurvePoint`): localize
+    ``frames`` with ``net`` (in eval mode; confident 60 % for the evidential head, all cells for L1)
+    given the scene centre ``center`` [3]: ``median_t_cm``, ``median_r_deg``, ``acc_5cm_5deg`` (%)
+    and ``coord_l1_m`` (mean L1 of the predicted scene coordinates over valid cells)."""
+    import torch
+
+    lc = LocalizeConfig(run="", scene="", mode="confident" if net.evidential else "all", plots=False)
+    with torch.no_grad():
+        recs = localize_frames(net, {"center": center}, frames, lc, progress=False)
+    s = summarize_errors(np.array([r["t_err_m"] for r in recs]), np.array([r["r_err_deg"] for r in recs]))
+    return {"median_t_cm": s["median_t_cm"], "median_r_deg": s["median_r_deg"], "acc_5cm_5deg": s["acc_5cm_5deg"],
+            "coord_l1_m": float(np.nanmean([r["coord_l1_m"] for r in recs]))}
 
 
 def _image_records(loc: Localizer, images: list[Path], cfg: LocalizeConfig) -> list[dict]:

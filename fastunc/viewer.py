@@ -44,7 +44,7 @@ import numpy as np
 from .scene_view import CloudConfig, RunContents, TrainingViews, add_cloud_args, cloud_config, load_run_contents
 
 __all__ = ["STATUS_COLORS", "REASON_COLORS", "COLOR_MODES", "point_colors", "point_heights", "cut_height",
-           "camera_panel", "error_color", "confidence_color", "build_scene", "start_viewer", "view_hint", "register_cli"]
+           "camera_panel", "error_color", "confidence_color", "build_scene", "start_viewer", "register_cli"]
 
 log = logging.getLogger(__name__)
 
@@ -190,7 +190,7 @@ def cut_height(contents: RunContents) -> tuple[float, float, float]:
 
 def _initial_camera(contents: RunContents) -> tuple[np.ndarray, np.ndarray]:
     """A view from above and behind the training cameras: ``(position, look_at)``."""
-    lo, hi = contents.aabb[:3], contents.aabb[3:]
+    lo, hi = contents.train.aabb[:3], contents.train.aabb[3:]
     centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     up = contents.up
     fwd = contents.train.c2w[:, :3, 2].mean(0) if len(contents.train.c2w) else np.array([1.0, 0.0, 0.0])
@@ -201,7 +201,7 @@ def _initial_camera(contents: RunContents) -> tuple[np.ndarray, np.ndarray]:
 
 def build_scene(server, contents: RunContents) -> dict:
     """Fill a ``viser.ViserServer`` with ``contents``; returns the handles by name (for tests)."""
-    lo, hi = contents.aabb[:3], contents.aabb[3:]
+    lo, hi = contents.train.aabb[:3], contents.train.aabb[3:]
     diag = float(np.linalg.norm(hi - lo))
     scale = 0.035 * diag  # frustum size
     sc, gui = server.scene, server.gui
@@ -368,21 +368,10 @@ def _candidate_legend(c) -> str:
 
 
 def _query_summary(est) -> str:
-    from .localize import summarize_errors
-
-    s = summarize_errors(est.t_err_m, est.r_err_deg)
+    s = est.summary
     return (f"{est.label}: {int(est.ok.sum())}/{len(est.ok)} localized, median {s['median_t_cm']:.1f} cm, "
             f"{s['median_r_deg']:.2f}°; {s['acc_5cm_5deg']:.0f} % under 5 cm, 5°  \n"
             "green < 5 cm & 5°, orange < 10 cm & 10°, red beyond; red ground truth: not localized")
-
-
-def view_hint(run) -> str:
-    """The line a finished run prints: the command that shows it in 3-D (and the install it needs)."""
-    import importlib.util
-    import shlex
-
-    need = "" if importlib.util.find_spec("viser") else "  (first: pip install \"fastunc[viewer]\")"
-    return f"in 3-D: fastunc view {shlex.quote(str(run))}{need}"
 
 
 def start_viewer(run, *, host: str = "127.0.0.1", port: int = 8080, cloud: CloudConfig | None = None,
@@ -402,10 +391,8 @@ def start_viewer(run, *, host: str = "127.0.0.1", port: int = 8080, cloud: Cloud
 def _cli(args) -> int:
     try:
         server, url, _ = start_viewer(args.run, host=args.host, port=args.port, cloud=cloud_config(args))
-    except RuntimeError as e:
-        from .cli import CLIError
-
-        raise CLIError(str(e)) from None
+    except RuntimeError as e:  # no viewer extra: a user error like the others (fastunc: error: ..., exit 2)
+        raise ValueError(str(e)) from None
     print(f"fastunc view: {Path(args.run)} at {url}  (on a remote machine: ssh -L {server.get_port()}:localhost:"
           f"{server.get_port()} HOST, then open it here; Ctrl-C stops)", flush=True)
     try:

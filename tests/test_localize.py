@@ -14,8 +14,8 @@ from fastunc.demo_scene import make_demo_scene
 from fastunc.geometry import look_at, pose_errors, project, transform_points
 from fastunc.localize import LocalizeConfig, summarize_errors
 from fastunc.pose_solvers import ransac_kabsch, ransac_pnp, select_correspondences
-from fastunc.pipeline import PipelineConfig, stage_configs
-from fastunc.scr_train import frame_targets
+from fastunc.stages import PipelineConfig, stage_configs
+from fastunc.scr_data import frame_targets
 
 K = np.array([[262.5, 0, 160.0], [0, 262.5, 120.0], [0, 0, 1]])
 
@@ -239,7 +239,7 @@ def _oracle_in_order(monkeypatch, frames):
     """Replace the net by the true scene coordinates of ``frames``' output cells, query after query."""
     truth = [frame_targets(fr, np.zeros(3)).coords[4::8, 4::8].astype(np.float32) for fr in frames]
     calls = iter(range(10 ** 6))
-    from fastunc.scr_train import predict_frame as net_pred
+    from fastunc.scr_predict import predict_frame as net_pred
 
     def oracle(net, rgb, center):
         pred = net_pred(net, rgb, center)
