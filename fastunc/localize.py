@@ -57,9 +57,9 @@ from .pose_calibration import (BOUNDS, LEVERS, MEASURES, PoseCalibration, fit_ca
                                uncalibrated, uncertainty_report)
 from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ransac_kabsch, ransac_pnp,
                            select_correspondences)
-from .poses import read_matrix, read_pose_matrix, write_poses
+from .poses import pose_distances, read_matrix, read_pose_matrix, write_poses
 from .progress import progress_bar
-from .scene import evenly_spaced, load_scene, load_spaced, read_depth, read_rgb, split_names
+from .scene import evenly_spaced, load_scene, load_spaced, read_depth, read_rgb, scene_poses, split_names
 from .scr_data import STRIDE, extra_source, load_frames
 from .scr_predict import load_checkpoint, predict_frame
 from .threads import torch_threads
@@ -248,6 +248,7 @@ class Localizer:
         self.calibration: PoseCalibration = uncalibrated()
         self.calibration_records: list[dict] = []
         self._camera: tuple[np.ndarray, tuple[int, int]] | None = None
+        self._train_poses: np.ndarray | None = None
 
     @classmethod
     def load(cls, run: str | Path, *, rgbd: bool = False, calibrate: bool = True, **settings) -> "Localizer":
@@ -281,6 +282,32 @@ class Localizer:
                                  f"(--intrinsics)") from None
             self._camera = (fr.K.copy(), fr.hw)
         return self._camera
+
+    @property
+    def train_poses(self) -> np.ndarray:
+        """[N, 4, 4] camera-to-world poses of the images the net trained on (its real frames and the rendered
+        views of its ``--extra`` sources); [0, 4, 4] if its training scene cannot be read."""
+        if self._train_poses is None:
+            tc = self.ckpt["train_config"]
+            poses = []
+            try:
+                names = split_names(tc["scene"], tc["split"])[::int(tc["every"])]
+                poses.append(scene_poses(tc["scene"], names))
+                for entry in tc.get("extra") or []:
+                    root, views = extra_source(entry)
+                    poses.append(scene_poses(root, views if views is not None else split_names(root, "all")))
+            except (FileNotFoundError, ValueError) as e:
+                log.warning("the map's training cameras are unknown (%s): no novelty measure", e)
+            self._train_poses = np.concatenate(poses) if poses else np.zeros((0, 4, 4))
+        return self._train_poses
+
+    def novelty(self, c2w: np.ndarray) -> float:
+        """How far a pose is from every camera the net trained on: min over them of centre distance (m) plus the
+        optical axes' angle / 100 (10° weigh as 10 cm; :func:`fastunc.poses.nearest_poses`); NaN if unknown."""
+        if not len(self.train_poses):
+            return math.nan
+        dist, ang = pose_distances(self.train_poses, c2w)
+        return float(np.min(dist + ang / 100.0))
 
     def prepare(self, rgb, depth=None, K=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Scale a query to the net's focal length: ``(rgb [h, w, 3] uint8, K [3, 3], depth [h, w] m or None)``.
@@ -387,6 +414,7 @@ class Localizer:
                 cov, _ = pnp_covariance(pix_N2[sel][inl], world, K, res.c2w, sig)
             rec.update(raw_measures(cov))
             rec["epistemic"] = float(epi_N[sel][inl].mean()) if evid else math.nan
+            rec["novelty_m"] = self.novelty(res.c2w)
             if cfg.spread_runs:
                 d_t, d_r = [], []
                 for j in range(1, cfg.spread_runs + 1):
@@ -437,6 +465,7 @@ class Localizer:
                     self.calibration = PoseCalibration.from_dict(d["calibration"], where=str(path))
                     self.calibration_records = d["records"]
                     self._camera = (np.array(d["camera"]["K"]), tuple(d["camera"]["hw"]))
+                    self._train_poses = np.array(d["train_poses"]).reshape(-1, 4, 4)
                     return
             except (ValueError, KeyError, TypeError) as e:
                 log.warning("%s: not reused (%s); fitting again", path, e)
@@ -456,7 +485,8 @@ class Localizer:
         K, hw = self.camera
         try:
             atomic_write_json(path, {"key": key, "calibration": self.calibration.to_dict(), "records": recs,
-                                     "camera": {"K": K.tolist(), "hw": list(hw)}})
+                                     "camera": {"K": K.tolist(), "hw": list(hw)},
+                                     "train_poses": self.train_poses.tolist()})
         except OSError as e:  # a read-only map still localizes; it fits again next time
             log.warning("pose calibration not cached (%s)", e)
         log.info("pose calibration: %d queries (%d failures), scales t68 %.2f t95 %.2f r68 %.2f r95 %.2f", len(recs),

@@ -44,11 +44,12 @@ SUCCESS_CM, SUCCESS_DEG = 5.0, 5.0
 #: ``inliers`` (RANSAC inlier count: the DSAC*/ACE baseline), ``inlier_ratio`` (inliers / correspondences),
 #: ``epistemic`` (minus the log mean epistemic uncertainty of the inliers), ``covariance`` (minus the log of
 #: the calibrated 68 % radii in units of the success thresholds), ``spread`` (minus the log distance of
-#: RANSAC re-runs with other seeds), ``combined`` (a logistic model of all of them).
-LEVERS = ("inliers", "inlier_ratio", "epistemic", "covariance", "spread", "combined")
+#: RANSAC re-runs with other seeds), ``novelty`` (minus the log distance of the estimate from the nearest camera the
+#: net trained on: centre distance + axis angle / 100), ``combined`` (a logistic model of all of them).
+LEVERS = ("inliers", "inlier_ratio", "epistemic", "covariance", "spread", "novelty", "combined")
 #: The raw per-query measures a record holds (NaN where not computed).
 MEASURES = ("n_inliers", "n_corr", "epistemic", "t68_raw_m", "t95_raw_m", "r68_raw_deg", "r95_raw_deg",
-            "spread_t_m", "spread_r_deg")
+            "spread_t_m", "spread_r_deg", "novelty_m")
 _RADII = ("t68", "t95", "r68", "r95")
 #: How the radii scales are fitted (:func:`fit_calibration`).
 BOUNDS = ("constant", "regression")
@@ -86,27 +87,31 @@ def lever_score(rec: dict, lever: str, scales: dict | None = None) -> float:
         return -_log(s["t68"] * rec["t68_raw_m"] / (SUCCESS_CM / 100.0) + s["r68"] * rec["r68_raw_deg"] / SUCCESS_DEG)
     if lever == "spread":
         return -_log(rec["spread_t_m"] / (SUCCESS_CM / 100.0) + rec["spread_r_deg"] / SUCCESS_DEG + 1e-6)
+    if lever == "novelty":
+        return -_log(rec.get("novelty_m", math.nan) + 1e-3)
     raise ValueError(f"lever: expected one of {LEVERS}, got {lever!r}")
 
 
-def _features(rec: dict, lever: str, scales: dict, use_spread: bool) -> np.ndarray:
+def _features(rec: dict, lever: str, scales: dict, use_spread: bool, use_novelty: bool = False) -> np.ndarray:
     if lever != "combined":
         return np.array([lever_score(rec, lever, scales)])
-    names = ["inliers", "inlier_ratio", "epistemic", "covariance"] + (["spread"] if use_spread else [])
+    names = ["inliers", "inlier_ratio", "epistemic", "covariance"] + (["spread"] if use_spread else []) + \
+        (["novelty"] if use_novelty else [])
     x = [lever_score(rec, n, scales) for n in names]
     x[0] = _log(max(x[0], 1.0))
     return np.array(x)
 
 
 #: Measures the "regression" bounds scale on (logs; a column is left out if a calibration query lacks it).
-_BOUND_FEATURES = ("epistemic", "inlier_ratio", "inliers")
+_BOUND_FEATURES = ("epistemic", "inlier_ratio", "inliers", "novelty")
 
 
 def _bound_features(rec: dict, cols: list[str]) -> np.ndarray:
     """[1 + F]: a constant and the logs of the query's measures ``cols``."""
     v = {"epistemic": _log(rec["epistemic"]),
          "inlier_ratio": _log(max(rec["n_inliers"], 1) / max(rec["n_corr"], 1)),
-         "inliers": _log(max(rec["n_inliers"], 1))}
+         "inliers": _log(max(rec["n_inliers"], 1)),
+         "novelty": _log(rec.get("novelty_m", math.nan) + 1e-3)}
     return np.array([1.0] + [v[c] for c in cols])
 
 
@@ -158,6 +163,7 @@ class PoseCalibration:
     mean: list = field(default_factory=list)  # feature standardisation
     std: list = field(default_factory=list)
     use_spread: bool = False  # the combined lever includes the RANSAC re-run spread
+    use_novelty: bool = False  # the combined lever includes the novelty
     bounds: str = "constant"  # radii scales: "constant" (one per radius) or "regression" (on the query's measures)
     bounds_model: dict = field(default_factory=dict)  # "regression": per axis (t, r) its coefficients and quantiles
     calibrated: bool = False  # False: no calibration queries (scales 1, confidence from the raw covariance)
@@ -186,7 +192,7 @@ class PoseCalibration:
             return float(_sigmoid(4.0 * lever_score(rec, "covariance")))
         if not any(self.weights[:-1]):  # a constant: the calibration queries' success rate
             return float(_sigmoid(self.weights[-1]))
-        x = _features(rec, self.lever, self.scales, self.use_spread)
+        x = _features(rec, self.lever, self.scales, self.use_spread, self.use_novelty)
         if not np.all(np.isfinite(x)):
             return 0.0 if np.any(x == -np.inf) else float("nan")
         z = ((x - np.asarray(self.mean)) / np.asarray(self.std)) @ np.asarray(self.weights[:-1]) + self.weights[-1]
@@ -269,9 +275,12 @@ def fit_calibration(records: list[dict], lever: str = "combined", sources: dict 
         raw = np.array([r[f"{key}_raw_{'m' if key[0] == 't' else 'deg'}"] for r in loc])
         scales[key] = float(np.quantile(err / np.maximum(raw, 1e-12), q))
     use_spread = lever == "combined" and all(math.isfinite(r.get("spread_t_m", math.nan)) for r in loc)
+    use_novelty = lever == "combined" and all(math.isfinite(r.get("novelty_m", math.nan)) for r in loc)
+    if lever == "novelty" and not all(math.isfinite(r.get("novelty_m", math.nan)) for r in loc):
+        raise ValueError("lever 'novelty' needs the map's training cameras")
     if lever == "spread" and not all(math.isfinite(r.get("spread_t_m", math.nan)) for r in loc):
         raise ValueError("lever 'spread' needs the RANSAC re-runs (spread_runs > 0)")
-    X = np.stack([_features(r, lever, scales, use_spread) for r in loc])
+    X = np.stack([_features(r, lever, scales, use_spread, use_novelty) for r in loc])
     X = np.where(np.isfinite(X), X, np.nan)
     col_lo = np.nanmin(X, 0)
     X = np.where(np.isnan(X), col_lo - 1.0, X)  # "-inf" scores (e.g. a zero spread's log) sit below the rest
@@ -281,7 +290,7 @@ def fit_calibration(records: list[dict], lever: str = "combined", sources: dict 
         log.warning("pose calibration: %d failures among %d calibration queries: the confidence map is poorly "
                     "determined", fails, len(records))
     return PoseCalibration(lever=lever, scales=scales, weights=w.tolist(), mean=mu.tolist(), std=sd.tolist(),
-                           use_spread=use_spread, bounds=bounds,
+                           use_spread=use_spread, use_novelty=use_novelty, bounds=bounds,
                            bounds_model=_fit_bounds_model(loc) if bounds == "regression" else {},
                            calibrated=True, n_queries=len(records), n_failures=fails,
                            sources=sources or {})

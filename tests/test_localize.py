@@ -331,6 +331,15 @@ def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_r
     train, test = split_names(scene, "train"), split_names(scene, "test")
     assert cal.n_queries == 6 and set(cal.sources["real"]) == set(train) - set(train[::4])
     assert not set(cal.sources["real"]) & set(test) and (run / "calibration-pnp.json").is_file()
+    # novelty: distance (m) + axis angle / 100 to the nearest camera the net trained on (every 4th train frame)
+    from fastunc.scene import scene_poses
+
+    poses = scene_poses(scene, train[::4])
+    assert len(lz.train_poses) == len(poses) and lz.novelty(poses[1]) == 0.0
+    moved = poses[1].copy()
+    moved[:3, 3] += [0.0, 0.1, 0.0]
+    dist = np.linalg.norm(poses[:, :3, 3] - moved[:3, 3], axis=1)
+    assert lz.novelty(moved) == pytest.approx(min(0.1, dist.min()), abs=1e-9)
     est = lz.localize(np.full((48, 64, 3), 128, np.uint8))
     assert (not est.ok and est.confidence == 0.0) or est.confidence < 0.2, est
     # the cache is reused (same step and settings) and refitted when a setting changes
