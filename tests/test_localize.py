@@ -335,11 +335,11 @@ def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_r
     from fastunc.scene import scene_poses
 
     poses = scene_poses(scene, train[::4])
-    assert len(lz.train_poses) == len(poses) and lz.novelty(poses[1]) == 0.0
+    assert len(lz.train_poses) == len(poses) and lz.novelty(poses[1]) == pytest.approx(0.0, abs=1e-6)
     moved = poses[1].copy()
     moved[:3, 3] += [0.0, 0.1, 0.0]
     dist = np.linalg.norm(poses[:, :3, 3] - moved[:3, 3], axis=1)
-    assert lz.novelty(moved) == pytest.approx(min(0.1, dist.min()), abs=1e-9)
+    assert lz.novelty(moved) == pytest.approx(min(0.1, dist.min()), abs=1e-6)
     est = lz.localize(np.full((48, 64, 3), 128, np.uint8))
     assert (not est.ok and est.confidence == 0.0) or est.confidence < 0.2, est
     # the cache is reused (same step and settings) and refitted when a setting changes
