@@ -53,8 +53,8 @@ import numpy as np
 from .geometry import backproject, check_intrinsics, invert_pose, pose_errors
 from .io import atomic_write_json, atomic_write_text, read_json
 from .plots import plot_cdf, plot_reliability, plot_trajectory
-from .pose_calibration import (BOUNDS, LEVERS, MEASURES, PoseCalibration, fit_calibration, raw_measures, successes,
-                               uncalibrated, uncertainty_report)
+from .pose_calibration import (BOUNDS, LEVERS, MEASURES, PoseCalibration, bound_coverage, fit_calibration, raw_measures,
+                               successes, uncalibrated, uncertainty_report)
 from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ransac_kabsch, ransac_pnp,
                            select_correspondences)
 from .poses import pose_distances, read_matrix, read_pose_matrix, write_poses
@@ -65,6 +65,7 @@ from .scr_predict import load_checkpoint, predict_frame
 from .threads import torch_threads
 
 __all__ = ["LocalizeConfig", "Localizer", "PoseEstimate", "resolve_map", "expand_queries", "query_frames",
+           "calibration_queries", "calibration_subset", "CALIB_SOURCES",
            "summarize_errors", "localize_frames", "learning_curve_point", "run_localize", "register_cli"]
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,7 @@ class LocalizeConfig:
     calib_lever: str = "combined"  # what the confidence is built from (fastunc.pose_calibration.LEVERS)
     calib_max: int = 200  # calibration queries per source (held-out training frames, unselected views)
     calib_bounds: str = "constant"  # radii scales: "constant" or "regression" on the query's measures
+    calib_sources: str = "auto"  # fit on "real" held-out frames, "rendered" unselected views, "all", or "auto"
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -115,6 +117,8 @@ class LocalizeConfig:
         if self.reproj_px <= 0 or self.inlier_m <= 0 or self.iterations < 1:
             raise ValueError(f"reproj_px/inlier_m/iterations must be positive, got "
                              f"{self.reproj_px}/{self.inlier_m}/{self.iterations}")
+        if self.calib_sources not in CALIB_SOURCES:
+            raise ValueError(f"calib_sources: expected one of {CALIB_SOURCES}, got {self.calib_sources!r}")
         if self.calib_bounds not in BOUNDS:
             raise ValueError(f"calib_bounds: expected one of {BOUNDS}, got {self.calib_bounds!r}")
         if self.calib_lever not in LEVERS:
@@ -448,28 +452,46 @@ class Localizer:
     # -- calibration
 
     def _calib_settings(self) -> dict:
+        """What the calibration queries' records depend on (the cache's key); the lever, the bounds model and the
+        sources are fitted from the records on every load (cheap)."""
         c = self.cfg
         return {k: getattr(c, k) for k in ("keep", "mode", "solver", "reproj_px", "inlier_m", "iterations", "confidence",
-                                           "min_inliers", "seed", "sigma_px", "sigma_m", "spread_runs", "calib_lever",
-                                           "calib_max", "calib_bounds")}
+                                           "min_inliers", "seed", "sigma_px", "sigma_m", "spread_runs", "calib_max")}
 
     def _calibrate(self) -> None:
-        """Fit the pose calibration on :func:`calibration_queries`, or reuse ``NET/calibration-SOLVER.json``
-        written for the same checkpoint step and settings."""
+        """Localize the :func:`calibration_queries` (or reuse their records from ``NET/calibration-SOLVER.json``,
+        written for the same checkpoint step and settings) and fit the pose calibration on those of
+        ``cfg.calib_sources`` (:func:`calibration_subset`)."""
         path = self.net_dir / f"calibration-{self.cfg.solver}.json"
         key = {"step": int(self.ckpt["step"]), "settings": self._calib_settings()}
+        recs = None
         if path.is_file():
             try:
                 d = read_json(path)
                 if d.get("key") == key:
-                    self.calibration = PoseCalibration.from_dict(d["calibration"], where=str(path))
-                    self.calibration_records = d["records"]
+                    recs = d["records"]
                     self._camera = (np.array(d["camera"]["K"]), tuple(d["camera"]["hw"]))
                     self._train_poses = np.array(d["train_poses"]).reshape(-1, 4, 4)
-                    return
             except (ValueError, KeyError, TypeError) as e:
-                log.warning("%s: not reused (%s); fitting again", path, e)
-        frames, sources = calibration_queries(self.net_dir, self.ckpt, self.cfg.calib_max)
+                log.warning("%s: not reused (%s); localizing the calibration queries again", path, e)
+        if recs is None:
+            recs = self._calibration_records()
+            K, hw = self.camera
+            try:
+                atomic_write_json(path, {"key": key, "records": recs, "camera": {"K": K.tolist(), "hw": list(hw)},
+                                         "train_poses": self.train_poses.tolist()})
+            except OSError as e:  # a read-only map still localizes; it localizes them again next time
+                log.warning("pose calibration not cached (%s)", e)
+        self.calibration_records = recs
+        fit_on = calibration_subset(recs, self.cfg.calib_sources)
+        sources = {src: [r["name"] for r in fit_on if r["source"] == src] for src in ("real", "rendered")}
+        self.calibration = fit_calibration(fit_on, self.cfg.calib_lever, {k: v for k, v in sources.items() if v},
+                                           bounds=self.cfg.calib_bounds)
+        log.info("pose calibration: %d queries (%d failures), scales t68 %.2f t95 %.2f r68 %.2f r95 %.2f", len(fit_on),
+                 self.calibration.n_failures, *(self.calibration.scales[k] for k in ("t68", "t95", "r68", "r95")))
+
+    def _calibration_records(self) -> list[dict]:
+        frames, _ = calibration_queries(self.net_dir, self.ckpt, self.cfg.calib_max)
         self.calibration = uncalibrated()  # the records' raw measures do not depend on it
         recs = []
         rgbd = self.cfg.solver == "kabsch"
@@ -480,17 +502,26 @@ class Localizer:
                 img, K, d = self.prepare(fr.rgb, fr.depth if rgbd else None, fr.K)
                 rec = self.record(img, K, d, fr.c2w, name=fr.name)
             recs.append({"source": src, **{k: v for k, v in rec.items() if k in _CAL_KEYS}})
-        self.calibration = fit_calibration(recs, self.cfg.calib_lever, sources, bounds=self.cfg.calib_bounds)
-        self.calibration_records = recs
-        K, hw = self.camera
-        try:
-            atomic_write_json(path, {"key": key, "calibration": self.calibration.to_dict(), "records": recs,
-                                     "camera": {"K": K.tolist(), "hw": list(hw)},
-                                     "train_poses": self.train_poses.tolist()})
-        except OSError as e:  # a read-only map still localizes; it fits again next time
-            log.warning("pose calibration not cached (%s)", e)
-        log.info("pose calibration: %d queries (%d failures), scales t68 %.2f t95 %.2f r68 %.2f r95 %.2f", len(recs),
-                 self.calibration.n_failures, *(self.calibration.scales[k] for k in ("t68", "t95", "r68", "r95")))
+        return recs
+
+
+#: Which calibration queries the calibration is fitted on (:func:`calibration_subset`).
+CALIB_SOURCES = ("auto", "all", "real", "rendered")
+#: ``auto`` takes the rendered views alone from this many on.
+MIN_RENDERED = 20
+
+
+def calibration_subset(records: list[dict], sources: str) -> list[dict]:
+    """The calibration records to fit on: ``all``, only ``real`` (held-out training frames) or only ``rendered``
+    (unselected views); ``auto``: the rendered views when there are at least :data:`MIN_RENDERED`, else all —
+    rendered views sit at novel poses like the queries, held-out training frames between training cameras
+    (docs/RESULTS.md, "How far to trust a pose")."""
+    if sources not in CALIB_SOURCES:
+        raise ValueError(f"calib_sources: expected one of {CALIB_SOURCES}, got {sources!r}")
+    rendered = [r for r in records if r["source"] == "rendered"]
+    if sources == "auto":
+        return rendered if len(rendered) >= MIN_RENDERED else records
+    return records if sources == "all" else [r for r in records if r["source"] == sources]
 
 
 #: What a calibration record keeps (the cache's ``records``).
@@ -728,7 +759,17 @@ def _write_outputs(out: Path, cfg: LocalizeConfig, loc: Localizer, recs: list[di
         summary["n_queries"] = len(recs)
         summary["mean_coord_l1_m"] = float(np.nanmean([r["coord_l1_m"] for r in gt])) \
             if np.isfinite([r["coord_l1_m"] for r in gt]).any() else math.nan
-        unc = uncertainty_report(gt, loc.calibration, loc.calibration_records)
+        cfg_sources = calibration_subset(loc.calibration_records, cfg.calib_sources)
+        unc = uncertainty_report(gt, loc.calibration, cfg_sources)
+        if unc is not None and loc.calibration.calibrated:  # the same fit on each source of calibration queries
+            unc["bounds_by_source"] = {}
+            for src in ("real", "rendered", "all"):
+                sub = calibration_subset(loc.calibration_records, src)
+                if sum(r["ok"] for r in sub) >= 2:
+                    cl = fit_calibration(sub, loc.calibration.lever, bounds=loc.calibration.bounds, quiet=True)
+                    unc["bounds_by_source"][src] = {**bound_coverage(gt, cl), "n_calibration": len(sub),
+                                                    "auroc": uncertainty_report(
+                                                        [{**r, "confidence": cl.confidence(r)} for r in gt], cl, sub)["auroc"]}
     cal = loc.calibration
     report = {"config": asdict(cfg), "solver": cfg.solver, "checkpoint_step": int(loc.ckpt["step"]),
               "loss": loc.ckpt["train_config"]["loss"], "summary": summary, "uncertainty": unc,
@@ -822,6 +863,10 @@ def _report_md(cfg: LocalizeConfig, report: dict) -> str:
         ]
         lines += [f"| {k} | {v['auroc']:.3f} | {v['precision_at']['50']:.1f} % | {v['auc']:.1f} % | "
                   f"{v['mean_confidence_failures']:.3f} |" for k, v in u["levers"].items()]
+        for name, bb in u.get("bounds_by_source", {}).items():
+            lines.append(f"\nCalibrated on the {name} calibration queries ({bb['n_calibration']}): AUROC {bb['auroc']:.3f}; "
+                         f"{bb['t68']:.1f} / {bb['t95']:.1f} % of translation errors in t68 / t95, {bb['r68']:.1f} / "
+                         f"{bb['r95']:.1f} % of rotation errors in r68 / r95.")
         for name, bb in u.get("bounds_by_model", {}).items():
             lines.append(f"\nBounds calibrated `{name}`: {bb['t68']:.1f} / {bb['t95']:.1f} % of translation errors in "
                          f"t68 / t95, {bb['r68']:.1f} / {bb['r95']:.1f} % of rotation errors in r68 / r95.")
@@ -840,7 +885,7 @@ def _localize_cmd(args: argparse.Namespace) -> int:
                                 inlier_m=args.inlier_m, iterations=args.iterations, seed=args.seed, threads=args.threads,
                                 plots=not args.no_plots, spread_runs=args.spread_runs,
                                 calibrate=not args.no_calibration, calib_lever=args.lever,
-                                calib_bounds=args.bounds))
+                                calib_bounds=args.bounds, calib_sources=args.calib_sources))
     return 0
 
 
@@ -872,6 +917,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--bounds", choices=BOUNDS, default=d.calib_bounds,
                    help="how the error bounds are calibrated: one scale per radius, or scales regressed on the "
                         "query's epistemic uncertainty and inliers (default %(default)s)")
+    p.add_argument("--calib-sources", choices=CALIB_SOURCES, default=d.calib_sources,
+                   help="calibration queries to fit on: held-out training frames (real), unselected rendered views, "
+                        "all, or auto (rendered views when there are 20, else all; default %(default)s)")
     p.add_argument("--spread-runs", type=int, default=d.spread_runs,
                    help="RANSAC re-runs with other seeds for the 'spread' lever (default %(default)s = off)")
     p.add_argument("--no-calibration", action="store_true",

@@ -345,6 +345,12 @@ def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_r
     # the cache is reused (same step and settings) and refitted when a setting changes
     again = loc.Localizer.load(run, threads=1)
     assert again.calibration.to_dict() == cal.to_dict()
+    # a lever or bounds model is refitted from the cached records: no calibration query is localized again
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(loc.Localizer, "_calibration_records", lambda self: pytest.fail("re-localized"))
+    other = loc.Localizer.load(run, threads=1, calib_lever="inliers", calib_bounds="regression")
+    monkey.undo()
+    assert other.calibration.lever == "inliers" and other.calibration_records == again.calibration_records
     rep = loc.run_localize(LocalizeConfig(run=str(run), scene=str(scene), out=str(tmp_path / "o"), threads=1))
     assert rep["calibration"]["queries_also_calibration"] == [] and rep["uncertainty"]["n_queries"] == 4
     assert (tmp_path / "o" / "reliability.png").is_file()
@@ -359,3 +365,16 @@ def test_read_intrinsics_formats(tmp_path):
     p.write_text("500 five 320 240\n")
     with pytest.raises(ValueError, match="k.txt:1"):
         loc.read_intrinsics(p)
+
+
+def test_calibration_subset():
+    real = [{"source": "real", "ok": True}] * 30
+    rendered = [{"source": "rendered", "ok": True}] * loc.MIN_RENDERED
+    assert loc.calibration_subset(real + rendered, "auto") == rendered
+    assert loc.calibration_subset(real + rendered[:-1], "auto") == real + rendered[:-1]  # too few views: all
+    assert loc.calibration_subset(real + rendered, "real") == real
+    assert len(loc.calibration_subset(real + rendered, "all")) == 30 + loc.MIN_RENDERED
+    with pytest.raises(ValueError, match="calib_sources"):
+        loc.calibration_subset(real, "test")
+    with pytest.raises(ValueError, match="calib_sources"):
+        LocalizeConfig(run="r", calib_sources="test")
