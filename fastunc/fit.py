@@ -49,6 +49,7 @@ one would.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import math
@@ -59,6 +60,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .determinism import deterministic, resolve_deterministic
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
@@ -137,6 +139,8 @@ class FitConfig:
     log_every: int = 50  # metrics history period
     ckpt_every: int = 500  # checkpoint period
     preview_every: int = 0  # preview period (0 = only at the end)
+    deterministic: bool = False  # bit-identical runs and resumes for a fixed seed and thread count
+    # (fastunc.determinism; $FASTUNC_DETERMINISTIC overrides)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     march: MarchConfig = dataclasses.field(default_factory=MarchConfig)
 
@@ -684,6 +688,9 @@ class _Preview:
 def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=None) -> dict:
     """Train U-NeRF per ``cfg``; returns the summary written to ``metrics.json``.
 
+    With ``cfg.deterministic`` (or ``$FASTUNC_DETERMINISTIC=1``; a resumed run takes its saved config's)
+    the run repeats bit for bit for the same seed and thread count (:mod:`fastunc.determinism`).
+
     ``on_step(iteration, stats)``, if given, is called after every optimisation step (progress
     reporting; raising from it stops training with the last checkpoint kept).
 
@@ -691,6 +698,11 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
         FileNotFoundError / ValueError: bad scene or run folder.
     """
+    with contextlib.ExitStack() as stack:
+        return _fit(cfg, resume, progress, on_step, stack)
+
+
+def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextlib.ExitStack) -> dict:
     cfg.validate()
     init_taichi()
     out = Path(cfg.out)
@@ -708,6 +720,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         start_it = int(ck["iteration"])
         history = list(ck.get("history", []))
         train_seconds = float(ck.get("train_seconds", 0.0))
+    stack.enter_context(deterministic(resolve_deterministic(cfg.deterministic)))
     scene_path = _resolve_scene(cfg)
     t_load = time.perf_counter()
     scene = load_scene(scene_path, downscale=cfg.downscale, split=cfg.split, every=cfg.every)
@@ -834,7 +847,7 @@ def _fit_cli(args) -> int:
     base = read_config_file(args.config) if args.config else {}
     cfg = FitConfig.from_dict(base, where=args.config or "config")
     for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance", "pose_refine",
-              "distortion"):
+              "distortion", "deterministic"):
         v = getattr(args, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -865,5 +878,8 @@ def register_cli(sub) -> None:
                         "--no-pose-refine for exact poses, e.g. synthetic scenes; module docstring)")
     p.add_argument("--distortion", type=float,
                    help=f"weight of the distortion loss (default {FitConfig.distortion}; module docstring)")
+    p.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=None,
+                   help="bit-identical runs and resumes for a fixed seed and thread count (default "
+                        f"{'on' if FitConfig.deterministic else 'off'}; $FASTUNC_DETERMINISTIC overrides)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
     p.set_defaults(func=_fit_cli)

@@ -24,6 +24,8 @@ table, is the same fp32 scatter-add into the full-precision master that the opti
 Why not Taichi autodiff: see :mod:`fastunc.kernels.composite`; the backward here is a plain
 scatter-add written by hand (``ti.atomic_add``; on 2 CPU threads contention on the small, dense
 coarse levels costs little) and checked against finite differences and :func:`hash_encode_torch`.
+On the CPU, and on CUDA under torch's deterministic algorithms (:mod:`fastunc.determinism`), the
+table gradient is the race-free walk per level instead, which adds in a fixed order.
 """
 
 import functools  # no `from __future__ import annotations`: Taichi reads real annotations
@@ -343,7 +345,9 @@ class _HashEncode(torch.autograd.Function):
         g_out = g_out.contiguous()
         v_table = g_x = None
         if ctx.needs_input_grad[1]:
-            bwd = bwd_atomic if kernel_device().type == "cuda" else bwd_by_level
+            # atomics only on the GPU and outside deterministic mode (their order, and so the rounding, varies)
+            atomic = kernel_device().type == "cuda" and not torch.are_deterministic_algorithms_enabled()
+            bwd = bwd_atomic if atomic else bwd_by_level
             v_table = torch.zeros(ctx.table_shape, dtype=g_out.dtype, device=g_out.device)  # fresh buffer
             if u.shape[0] > 0:
                 bwd(u, levels, g_out, v_table)

@@ -418,12 +418,11 @@ def test_fit_with_pose_refinement_resumes_and_writes_refined_poses(tiny_scene, t
     fit(tiny_cfg(tiny_scene, b, iters=40, pose_refine=True, pose_warmup=10), resume=True, progress=False)
     ca, cb = load_run(a)[3], load_run(b)[3]
     assert ca["poses"]["tau"].shape == (16, 3) and ca["poses"]["tau"].abs().max() > 0  # it was trained
-    for k in ("omega", "tau"):
-        assert torch.allclose(ca["poses"][k], cb["poses"][k], atol=1e-7)
-    # exact to rounding: the resumed poses measured 4e-9 m from the straight run's (fused Adam on the
-    # reloaded small tensors, not reproducible bit for bit), which Adam's normalised steps carry into
-    # rarely hit table rows as ~1e-6 (a plain-loop Adam resumes bit-exactly)
-    assert torch.allclose(ca["model"]["table"], cb["model"]["table"], atol=1e-5)
+    # bit for bit in deterministic mode (tests/conftest.py): the rounding differences once seen here (4e-9 m
+    # in the poses, 1e-6 in the table) were torch's parallel atomic index backward, not the resume
+    for grp in ("poses", "model", "appearance"):
+        for k in ca[grp]:
+            assert torch.equal(ca[grp][k], cb[grp][k]), (grp, k)
     names, c2w = read_poses(a / "poses_refined.txt")
     assert names == ca["train_frames"] and c2w.shape == (16, 4, 4)
     # what candidates and the viewer use: the refined cameras of any subset, in the order asked
