@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .config import from_dict
 from .determinism import deterministic, resolve_deterministic
 from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
 from .kernels import OccupancyGrid
@@ -175,25 +176,11 @@ class FitConfig:
         return self
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "config") -> "FitConfig":
-        """Build from a (possibly partial) dict; unknown keys raise ValueError naming them."""
-        d = dict(d)
-        sub = {"field": FieldConfig, "march": MarchConfig}
-        kwargs = {}
-        names = {f.name for f in dataclasses.fields(cls)}
-        for k, v in d.items():
-            if k not in names:
-                raise ValueError(f"{where}: unknown option {k!r}")
-            if k in sub:
-                if not isinstance(v, dict):
-                    raise ValueError(f"{where}: {k!r} must be a table/object")
-                fnames = {f.name for f in dataclasses.fields(sub[k])}
-                bad = set(v) - fnames
-                if bad:
-                    raise ValueError(f"{where}: unknown option(s) {sorted(bad)} in {k!r}")
-                v = sub[k](**v)
-            kwargs[k] = v
-        return cls(**kwargs)
+    def from_dict(cls, d: dict, where: str = "config", prefix: str = "") -> "FitConfig":
+        """Build from a (possibly partial) dict, every value checked against its field's type (nested
+        ``field`` / ``march`` tables too) by :func:`fastunc.config.check_fields`: an unknown key or a
+        wrong type is a ValueError naming ``where`` and the key."""
+        return from_dict(cls, d, where, prefix)
 
 
 def read_config_file(path) -> dict:

@@ -70,6 +70,7 @@ from typing import Callable
 
 import numpy as np
 
+from .config import check_fields
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
 from .viewer import view_hint
 
@@ -138,15 +139,11 @@ class PipelineConfig:
     @classmethod
     def from_dict(cls, d: dict, where: str = "config") -> "PipelineConfig":
         """Build from a (partial) dict; unknown keys raise ValueError naming them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"{where}: unknown option(s) {bad}; top-level options are scene, out, every, k, "
-                             f"downscale, control, and the tables {list(SECTIONS)}")
-        for s in SECTIONS:
-            if s in d and not isinstance(d[s], dict):
-                raise ValueError(f"{where}: {s!r} must be a table/object of {s} settings")
-        return cls(**copy.deepcopy(d))
+        kwargs = check_fields(cls, copy.deepcopy(d), where)
+        for s in SECTIONS:  # each table against its stage's config class: a wrong type names file, table and key
+            if s in kwargs:
+                check_fields(_TABLE_CLASSES()[s], kwargs[s], where, f"[{s}] ")
+        return cls(**kwargs)
 
     def merged(self, other: dict) -> "PipelineConfig":
         """A copy with ``other``'s top-level values and table entries laid over this one's (nested tables, such
@@ -175,15 +172,24 @@ class PipelineConfig:
 # stage configs
 
 
+def _TABLE_CLASSES() -> dict:
+    """The config class each stage table of :class:`PipelineConfig` holds fields of."""
+    from .candidates import CandidateConfig
+    from .fit import FitConfig
+    from .localize import LocalizeConfig
+    from .render_views import RenderConfig
+    from .scr_train import TrainConfig
+    from .select import SelectConfig
+
+    return {"fit": FitConfig, "candidates": CandidateConfig, "render": RenderConfig, "scr": TrainConfig,
+            "select": SelectConfig, "finetune": TrainConfig, "localize": LocalizeConfig}
+
+
 def _fields(cls, d: dict, where: str, forbidden: tuple[str, ...]) -> dict:
-    names = {f.name for f in dataclasses.fields(cls)}
-    bad = sorted(set(d) - names)
-    if bad:
-        raise ValueError(f"{where}: unknown option(s) {bad}")
     set_here = sorted(set(d) & set(forbidden))
     if set_here:
         raise ValueError(f"{where}: {set_here} are set by the pipeline (use the top-level options)")
-    return dict(d)
+    return check_fields(cls, d, where)
 
 
 def stage_configs(cfg: PipelineConfig) -> dict:
