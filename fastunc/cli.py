@@ -12,6 +12,7 @@ import logging
 import sys
 
 from . import __version__
+from .io import OutputError, describe_os_error
 
 # Stage modules that provide ``register_cli(subparsers)``, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -61,9 +62,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except OutputError as e:  # an output the OS refused (disk full, permissions, a file in the way): fastunc.io
+        print(f"fastunc: error: {e}", file=sys.stderr)
+        return 1
     except (CLIError, ValueError, FileNotFoundError) as e:
         print(f"fastunc: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # any other write the OS refused, outside fastunc.io
+        print(f"fastunc: error: {describe_os_error(e)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fastunc: interrupted", file=sys.stderr)
         return 130

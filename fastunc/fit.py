@@ -62,7 +62,7 @@ import torch
 
 from .config import from_dict
 from .determinism import deterministic, resolve_deterministic
-from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
+from .io import atomic_torch_save, atomic_write_json, atomic_write_png, make_dirs, read_json, read_torch
 from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .poses import write_poses
@@ -730,7 +730,7 @@ def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextli
             log.info("occupancy prior: %.1f %% of cells from valid depth + %.1f %% along invalid-depth rays "
                      "(%.1f s)", 100 * (grid.occupied_fraction - unseen.float().mean().item()),
                      100 * unseen.float().mean().item(), time.perf_counter() - t_u)
-        out.mkdir(parents=True, exist_ok=True)
+        make_dirs(out)
         atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
     prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()
     appearance = FrameColorAffine(len(frames)) if cfg.appearance == "affine" else None
@@ -757,6 +757,7 @@ def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextli
             write_poses(out / REFINED_POSES, poses.refined(data.c2w.double()).numpy(), data.names)
 
     bar = progress_bar(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress)
+    stack.callback(bar.close)  # also on an error: its message then starts on a line of its own
     stats = {}
     rays_done, t_window = 0, time.perf_counter()
     t0 = time.perf_counter()

@@ -2,10 +2,17 @@
 
 Every output fastunc writes goes through here, so an interrupted job never leaves a
 half-written file under its final name.
+
+A write that the OS refuses (disk full, no permission, read-only file system, a file where a folder
+belongs, the folder removed meanwhile) raises :class:`OutputError` naming the file meant and the cause,
+after removing its temporary file; ``fastunc``'s entry (:func:`fastunc.cli.main`) prints it as one line
+(:func:`describe_os_error`) and exits with status 1.  The file under its final name is the previous
+complete one (or none), so the stage resumes from its last good checkpoint once the cause is removed.
 """
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -14,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
+__all__ = ["OutputError", "describe_os_error", "make_dirs", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
            "atomic_save_npz", "atomic_write_png", "read_json", "read_torch"]
 
 
@@ -25,20 +32,101 @@ def _file_mode() -> int:
     return 0o666 & ~mask
 
 
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically; parent folders are created."""
+class OutputError(OSError):
+    """An output could not be written: ``path`` is the file (or folder) meant, ``cause`` the OS's error.
+
+    ``str()`` is the one-line message the CLI prints: ``cannot write PATH: CAUSE; what to do``."""
+
+    def __init__(self, path, cause: OSError):
+        super().__init__(cause.errno, cause.strerror, str(path))
+        self.path, self.cause = Path(path), cause
+
+    def __reduce__(self):  # through multiprocessing (the sweep's local engine) with its own arguments
+        return OutputError, (self.path, self.cause)
+
+    def __str__(self) -> str:
+        return describe_os_error(self.cause, self.path)
+
+
+_ADVICE = {
+    errno.ENOSPC: "free some space or choose another output folder",
+    errno.EDQUOT: "free some space or choose another output folder",
+    errno.EACCES: "make the folder writable or choose another output folder",
+    errno.EPERM: "make the folder writable or choose another output folder",
+    errno.EROFS: "choose an output folder on a writable file system",
+    errno.ENOTDIR: "move that file away or choose another output folder",
+    errno.EEXIST: "move that file away or choose another output folder",
+    errno.EISDIR: "move that folder away or choose another output path",
+    errno.ENOENT: "keep the output folder in place while the command runs",
+}
+
+
+def _in_the_way(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` (or ``path`` itself) that is not a folder."""
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            return None if p.is_dir() or p == path else p
+    return None
+
+
+def describe_os_error(e: OSError, path=None) -> str:
+    """One line for an OS error while writing ``path`` (default ``e.filename``): what, why, what to do.
+
+    E.g. ``cannot write runs/a/checkpoint.pt: no space left on device; free some space or choose another
+    output folder, then run the command again (with --resume where it has one: it continues from the last
+    checkpoint)``."""
+    path = Path(path if path is not None else (e.filename or "?"))
+    cause = (e.strerror or str(e)).rstrip(".").lower() if e.errno else str(e)
+    if e.errno in (errno.ENOTDIR, errno.EEXIST):
+        block = _in_the_way(path)
+        if block is not None:
+            cause = f"{block} is a file, not a folder"
+        elif path.exists() and not path.is_dir() and e.errno == errno.EEXIST:
+            cause = f"{path} is a file, not a folder"
+    elif e.errno == errno.ENOENT:
+        cause = f"its folder {path.parent} is gone"
+    elif e.errno in (errno.EACCES, errno.EPERM):
+        cause = f"permission denied ({cause})" if "permission" not in cause else cause
+    advice = _ADVICE.get(e.errno, "fix the cause")
+    return (f"cannot write {path}: {cause}; {advice}, then run the command again (with --resume where it has "
+            "one: it continues from the last checkpoint)")
+
+
+def make_dirs(path) -> Path:
+    """``mkdir -p path`` for an output folder; an OS refusal is an :class:`OutputError` naming it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(path, e) from e
+    return path
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; parent folders are created.
+
+    Raises:
+        OutputError: the OS refused (module docstring); no temporary file is left behind.
+    """
+    path = Path(path)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as e:
+        if tmp is not None:
+            try:
+                Path(tmp).unlink(missing_ok=True)
+            except OSError:  # its folder went away or became unwritable: nothing left to remove there
+                pass
+        if isinstance(e, OSError) and not isinstance(e, OutputError):
+            raise OutputError(path, e) from e
         raise
     return path
 
