@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 import torch
 
+from .clock import now
 from .evidential import evidential_loss, kappa_from_variance, l1_loss
 from .geometry import backproject, color_agreement
 from .io import atomic_save_npz, atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
@@ -757,14 +758,14 @@ def run_train(cfg: TrainConfig) -> Path:
         save_checkpoint(ckpt_file, {
             "format": CKPT_FORMAT, "version": CKPT_VERSION, "net_config": net.config_dict(),
             "train_config": asdict(cfg), "center": center.tolist(), "step": step,
-            "train_seconds": elapsed0 + time.perf_counter() - t_start - eval_s, "final": final,
+            "train_seconds": elapsed0 + now() - t_start - eval_s, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
             "n_views": len(views), "n_real": len(frames), "precision": precision, "cycle": cycle,
             "cycle_start": cycle_start,
             "batch_queues": [q.tolist() for q in batches.queues],  # a resumed run draws the same batches
         })
 
-    t_start = time.perf_counter()
+    t_start = now()
     batches = _BatchOrder(len(frames), len(views) - len(frames), cfg.batch_size, cfg.real_fraction)
     if resume_ckpt is not None and len(resume_ckpt.get("batch_queues", [])) == len(batches.queues):
         batches.queues = [np.asarray(q, np.int64) for q in resume_ckpt["batch_queues"]]
@@ -773,13 +774,13 @@ def run_train(cfg: TrainConfig) -> Path:
 
     def curve_point() -> None:
         nonlocal eval_s
-        t = time.perf_counter()
+        t = now()
         point = {"step": step, "seconds": round(elapsed0 + t - t_start - eval_s, 2),
                  **learning_curve_point(net, center, eval_frames)}
         net.train()
         with open(run / "curve.jsonl", "a") as fh:
             fh.write(json.dumps(point) + "\n")
-        eval_s += time.perf_counter() - t
+        eval_s += now() - t
 
     hist = open(run / "history.jsonl", "a")
     bar = progress_bar(total=total, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
@@ -797,7 +798,7 @@ def run_train(cfg: TrainConfig) -> Path:
         if eval_frames and step == 0:
             curve_point()
         while True:
-            elapsed = elapsed0 + time.perf_counter() - t_start - eval_s
+            elapsed = elapsed0 + now() - t_start - eval_s
             if budget > 0 and elapsed >= budget:
                 if step < total:
                     log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
@@ -842,7 +843,7 @@ def run_train(cfg: TrainConfig) -> Path:
     if eval_frames:
         plot_curves({cfg.out: read_curve(run)}, run / "curve", f"E-SCRNet learning curve ({cfg.eval_split} split, "
                     f"{len(eval_frames)} frames)")
-    t_train = time.perf_counter() - t_start - eval_s
+    t_train = now() - t_start - eval_s
     log.info("train: %d steps in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, t_train,
              t_train / max(1, step), t_data, ckpt_file)
     return run

@@ -2,7 +2,6 @@
 fastunc.localize; the ``--rgbd`` path end to end on a tiny demo run."""
 
 import json
-import time
 
 import cv2
 import numpy as np
@@ -93,10 +92,21 @@ def test_ransac_kabsch_recovers_pose_with_half_outliers():
     clean[bad] = False
     far = np.linalg.norm(world - transform_points(c2w, cam), axis=1) > 0.05
     assert not (res.inliers & far).any() and (res.inliers & clean).sum() >= 0.99 * clean.sum()
-    # fast: a few ms for 1000 correspondences (the early stop needs ~50 hypotheses at 50 % inliers)
-    t0 = time.perf_counter()
-    ransac_kabsch(cam, world, inlier_m=0.03)
-    assert time.perf_counter() - t0 < 0.1
+    # fast: the early stop needs ~52 hypotheses at 50 % inliers (log 0.001 / log(1 - 0.5^3)), so one batch of
+    # 64 of the 1000 allowed is drawn; counted, not timed (a loaded host slows the clock, not the count)
+    import fastunc.localize as loc
+
+    drawn, real_fit = [], loc.rigid_fit_batched
+
+    def counting(c_B, w_B):
+        if c_B.shape[1] == 3:  # a batch of 3-point hypotheses (the refits take all inliers)
+            drawn.append(c_B.shape[0])
+        return real_fit(c_B, w_B)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(loc, "rigid_fit_batched", counting)
+        again = ransac_kabsch(cam, world, inlier_m=0.03, iterations=1000, batch=64)
+    assert again.ok and drawn == [64]
 
 
 def test_ransac_kabsch_skips_invalid_depth_and_is_seeded():

@@ -16,6 +16,7 @@ from fastunc.evidential import kappa_from_variance
 from fastunc.localize import LocalizeConfig, run_localize
 from fastunc.scene import load_scene
 from fastunc.scr_net import NetConfig, SCRNet, count_macs, count_params
+from fastunc.clock import TickClock, use_clock
 from fastunc.scr_train import (
     PredictConfig,
     SCRDataset,
@@ -411,15 +412,18 @@ def test_learning_curve_is_logged(trained):
 
 
 def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
+    # the budget is read on an injected clock that ticks 0.05 s per reading (one per step): 1.8 s are
+    # ~36 steps on any host, however loaded
     cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "budget"), steps=100_000, minutes=0.03, seed=0,
                       **{**TINY, "log_every": 1, "crop": 0.5, "batch_size": 0})  # and on crops, batch auto
-    run_train(cfg)
+    with use_clock(TickClock(0.05)):
+        run_train(cfg)
     ran = json.loads((tmp_path / "budget" / "config.json").read_text())
     assert (ran["crop"], ran["batch_size"]) == (0.5, 32)  # the run records what it resolved
     hist = [json.loads(line) for line in (tmp_path / "budget" / "history.jsonl").read_text().splitlines()]
     ckpt = torch.load(tmp_path / "budget" / "checkpoint.pt", weights_only=False)
-    assert 1 <= ckpt["step"] < 100_000 and not ckpt["final"]
-    assert ckpt["train_seconds"] == pytest.approx(1.8, abs=1.0)
+    assert ckpt["step"] == pytest.approx(1.8 / 0.05, abs=2) and not ckpt["final"]
+    assert ckpt["train_seconds"] == pytest.approx(1.8, abs=0.15)  # the budget, to the last curve point's and save's ticks
     # the 1-cycle schedule follows the clock, not the step count: the LR is near its floor at the end
     assert max(h["lr"] for h in hist) > 0.5 * cfg.lr and hist[-1]["lr"] < 0.1 * cfg.lr
     pts = [json.loads(line) for line in (tmp_path / "budget" / "curve.jsonl").read_text().splitlines()]
@@ -700,9 +704,11 @@ def test_time_budget_splits_between_the_two_cycles(demo, tmp_path):
     # 2.4 s: the first cycle's window is 1.6 s, the second's 0.8 s; each warms up and decays in its own
     cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "budget"), steps=100_000, minutes=0.04, seed=0,
                       **{**TINY, "log_every": 1, "restart": 0.5, "eval_split": ""})
-    run_train(cfg)
+    with use_clock(TickClock(0.05)):  # one tick per step: 2.4 s are ~48 steps, the first cycle ~32
+        run_train(cfg)
     ck = torch.load(tmp_path / "budget" / "checkpoint.pt", weights_only=False)
-    assert ck["cycle"] == 1 and 1 <= ck["cycle_start"] < ck["step"] < 150_000 and not ck["final"]
+    assert ck["cycle"] == 1 and not ck["final"]
+    assert ck["cycle_start"] == pytest.approx(1.6 / 0.05, abs=2) and ck["step"] == pytest.approx(2.4 / 0.05, abs=2)
     lrs = _lrs(tmp_path / "budget")
     first, second = lrs[:ck["cycle_start"]], lrs[ck["cycle_start"]:]
     assert first[-1] < 0.1 * cfg.lr and max(second) > 0.5 * cfg.lr and second[-1] < 0.1 * cfg.lr
