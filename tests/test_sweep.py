@@ -41,17 +41,43 @@ def _stamp(seconds, inputs):
     return {"pid": os.getpid(), "start": t0, "end": time.time()}
 
 
-def _meet(folder, me, peer, inputs):
-    """Mark ``me`` as running and wait (up to 60 s) for ``peer`` to run too; ``met``: they overlapped.
-    Unlike comparing two units' wall-clock stamps, this does not depend on how fast a child starts."""
-    t0 = time.time()
-    Path(folder, me).touch()
-    met = False
-    while not met and time.time() - t0 < 60:
-        met = Path(folder, peer).exists()
+#: How long a unit waits for an event (another unit's marker file) before giving up: a guard against a
+#: hang, never a measure of speed (the tests below order their units by events, not by the clock)
+EVENT_WAIT_S = 300
+
+
+def _await(folder, marker, inputs=None) -> bool:
+    """Wait until ``folder/marker`` exists (True), or :data:`EVENT_WAIT_S` passed (False)."""
+    t0 = time.monotonic()
+    while not Path(folder, marker).exists():
+        if time.monotonic() - t0 > EVENT_WAIT_S:
+            return False
         time.sleep(0.02)
-    time.sleep(0.2)  # let the peer see this marker before either ends
-    return {"pid": os.getpid(), "met": met, "start": t0, "end": time.time()}
+    return True
+
+
+def _meet(folder, me, peer, inputs, then=None):
+    """Mark ``me`` as running and wait for ``peer`` to run too; ``met``: they overlapped.  Each waits for
+    the other's "seen" marker before ending, so neither ends before the other saw it; with ``then``,
+    also for that marker.  ``me.done`` is written last: a unit that starts after this one finished sees it."""
+    Path(folder, me).touch()
+    met = _await(folder, peer)
+    Path(folder, f"{me}.saw").touch()
+    met = met and _await(folder, f"{peer}.saw") and (then is None or _await(folder, then))
+    Path(folder, f"{me}.done").touch()
+    return {"pid": os.getpid(), "met": met}
+
+
+def _meet_then(folder, me, peer, then, inputs):
+    return _meet(folder, me, peer, inputs, then=then)
+
+
+def _hangs(folder, inputs):
+    """Record its pid, then wait for a marker nobody writes; ``finished`` only if it was let run to the end."""
+    Path(folder, "hangs.pid").write_text(str(os.getpid()))
+    _await(folder, "never")
+    Path(folder, "hangs.finished").touch()
+    return {}
 
 
 def _dies_once(flag, value, inputs):
@@ -231,11 +257,17 @@ def _div0(inputs):
     return 1 / 0
 
 
-def _threads(inputs):
+def _threads(inputs, folder=None):
+    """Its thread counts; with ``folder``, the ``*.done`` markers there when it started."""
     import torch
 
+    done = sorted(p.name for p in Path(folder).glob("*.done")) if folder else None
     return {"env": os.environ.get("FASTUNC_THREADS"), "torch": torch.get_num_threads(), "pid": os.getpid(),
-            "start": time.time()}
+            "done_before": done}
+
+
+def _threads_in(folder, inputs):
+    return _threads(inputs, folder)
 
 
 def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(tmp_path):
@@ -243,7 +275,8 @@ def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(
     # and, alone, gets both cores; the result of every unit reaches its dependants and on_done
     units = [Unit("x", _meet, (str(tmp_path), "x", "y"), cpus=2),
              Unit("y", _meet, (str(tmp_path), "y", "x"), cpus=2),
-             Unit("after", _threads, deps=("x", "y"), cpus=2), Unit("sum", _add, (1,), deps=("after",))]
+             Unit("after", _threads_in, (str(tmp_path),), deps=("x", "y"), cpus=2),
+             Unit("sum", _add, (1,), deps=("after",))]
     infos = {}
     res = run_units(units, engine="local", cpus=2, on_done=lambda u, r, info: infos.setdefault(u.name, info))
     x, y = res["x"], res["y"]
@@ -251,29 +284,36 @@ def test_local_engine_runs_ready_units_side_by_side_on_their_share_of_the_cores(
     assert os.getpid() not in {x["pid"], y["pid"], res["after"]["pid"]}
     assert infos["x"]["cpus"] == infos["y"]["cpus"] == 1 and infos["after"]["cpus"] == 2
     assert res["after"]["env"] == "2" and res["after"]["torch"] == 2
-    assert res["after"]["start"] >= max(x["end"], y["end"])  # it waited for both
+    assert res["after"]["done_before"] == ["x.done", "y.done"]  # it waited for both
     assert res["sum"] == 1
-    # a unit's own error comes back at once: the unit running beside it (60 s) is stopped, not awaited
-    t0 = time.perf_counter()
+    # a unit's own error comes back at once: the unit running beside it (waiting for an event that never
+    # comes) is stopped, not awaited
+    hang = tmp_path / "hang"
+    hang.mkdir()
     with pytest.raises(ZeroDivisionError):
-        run_units([Unit("long", _stamp, (60.0,)), Unit("div", _div0)], engine="local", cpus=2)
-    assert time.perf_counter() - t0 < 30
+        run_units([Unit("long", _hangs, (str(hang),)), Unit("div", _div0)], engine="local", cpus=2)
+    assert not (hang / "hangs.finished").exists()
+    if (hang / "hangs.pid").exists():  # it had started: its process is gone
+        with pytest.raises(ProcessLookupError):
+            os.kill(int((hang / "hangs.pid").read_text()), 0)
     # a unit asking for fewer cores than are free keeps its count
     assert run_units([Unit("one", _threads, cpus=1)], engine="local", cpus=2)["one"]["torch"] == 1
     with pytest.raises(ValueError, match="address"):
         run_units([Unit("one", _threads)], engine="local", address="auto")
 
 
-def _grower(inputs):
+def _grower(folder, inputs):
     """A growing unit: follow the engine's grant (as a training loop does per step) until torch's thread
-    count has been 1 and then 3; returns the counts seen in order (repeats dropped)."""
+    count has been 1 and then 3; returns the counts seen in order (repeats dropped), and marks each new
+    count ``grower-N`` in ``folder`` (the other units wait for those events)."""
     from fastunc.threads import follow_grant
 
-    seen, t0 = [], time.time()
-    while time.time() - t0 < 120:
+    seen, t0 = [], time.monotonic()
+    while time.monotonic() - t0 < EVENT_WAIT_S:  # a hang guard
         n = follow_grant()
         if not seen or seen[-1] != n:
             seen.append(n)
+            Path(folder, f"grower-{n}").touch()
         if 1 in seen and seen[-1] == 3:
             break
         time.sleep(0.02)
@@ -284,9 +324,12 @@ def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back(tmp_
     # 3 cores: the grower starts beside "a" with 1 core and is lent the idle third at once (2); when
     # "a" ends, "b" and "c" become ready together and find one free core: one core lent to the grower
     # comes back (1) so that both start; when they end it is lent all three (its cpus)
-    units = [Unit("grower", _grower, cpus=3, grows=True), Unit("a", _stamp, (1.0,)),
-             Unit("b", _meet, (str(tmp_path), "b", "c"), deps=("a",)),
-             Unit("c", _meet, (str(tmp_path), "c", "b"), deps=("a",))]
+    # ordered by events, not by the clock: "a" runs until the grower has seen 2, "b" and "c" until it has
+    # seen 1, however slowly a loaded host starts and schedules the children
+    d = str(tmp_path)
+    units = [Unit("grower", _grower, (d,), cpus=3, grows=True), Unit("a", _await, (d, "grower-2")),
+             Unit("b", _meet_then, (d, "b", "c", "grower-1"), deps=("a",)),
+             Unit("c", _meet_then, (d, "c", "b", "grower-1"), deps=("a",))]
     infos = {}
     res = run_units(units, engine="local", cpus=3, on_done=lambda u, r, info: infos.setdefault(u.name, info))
     seen = res["grower"]  # b and c may end one after the other: 2, 1, (2,) 3
