@@ -59,6 +59,25 @@ def _best_time(fn, repeats: int) -> float:
     return best
 
 
+def _put_result(q, fn, args):
+    q.put(fn(*args))
+
+
+def in_fresh_process(fn, *args):
+    """``fn(*args)`` in a freshly spawned process (cold Taichi and torch, peak memory its own); its result.
+
+    ``fn`` must be a module-level function of an importable module or script and its result picklable."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_put_result, args=(q, fn, args))
+    p.start()
+    res = q.get()
+    p.join()
+    return res
+
+
 def machine_info() -> dict:
     cpu = platform.processor() or platform.machine()
     try:

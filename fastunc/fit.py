@@ -43,7 +43,10 @@ Run folder (``--out``): ``config.json`` (resolved), ``checkpoint.pt`` (atomic; m
 grid, iteration), ``metrics.json``, ``preview/*.png`` (held-out frame: RGB, depth, colour sigma,
 depth sigma, error maps). ``--resume`` continues from ``checkpoint.pt``; all randomness is drawn
 from generators seeded by ``(seed, iteration)``, so a resumed run ends where an uninterrupted
-one would.
+one would: bit for bit in deterministic mode (``deterministic = true``, ``--deterministic`` or
+``FASTUNC_DETERMINISTIC=1``; :mod:`fastunc.determinism`), to rounding otherwise (on more than one thread
+torch's index backward adds in a varying order: two straight 120-step demo fits ended 4.8e-3 apart in the
+hash table's largest relative difference).
 """
 
 from __future__ import annotations

@@ -13,13 +13,12 @@ depth MAE, AUSE (colour/depth vs random), train seconds and peak RSS of its own 
 """
 
 import argparse
-import multiprocessing as mp
 import resource
 import sys
 import time
 from pathlib import Path
 
-from fastunc.bench import machine_info, parse_overrides
+from fastunc.bench import in_fresh_process, machine_info, parse_overrides
 
 TARGETS = {
     "demo": {"psnr": 32.0, "depth_mae_m": 0.015, "train_seconds": 180.0},  # issue 13
@@ -32,7 +31,7 @@ def _mean_last(history, key, n=4):
     return sum(vals) / len(vals) if vals else None
 
 
-def _row(name, overrides, args, q):
+def _row(name, overrides, args):
     from fastunc.fit import FitConfig, fit
     from fastunc.nerf_eval import EvalConfig, evaluate
 
@@ -59,18 +58,12 @@ def _row(name, overrides, args, q):
                                       "ause_depth", "ause_depth_random", "spearman_color", "spearman_depth",
                                       "n_frames")})
     res["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    q.put(res)
+    return res
 
 
 def run_row(name, overrides, args):
     """Each row in its own process, so peak memory is that row's alone."""
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=_row, args=(name, overrides, args, q))
-    p.start()
-    res = q.get()
-    p.join()
-    return res
+    return in_fresh_process(_row, name, overrides, args)
 
 
 def main(argv=None) -> int:
