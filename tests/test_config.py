@@ -102,6 +102,7 @@ def test_values_of_the_right_type_are_taken_and_converted():
 @pytest.mark.parametrize("command,text", [
     (["fit"], 'iters = "many"\n'),
     (["pipeline", "SCENE"], '[fit]\niters = "many"\n'),
+    (["sweep", "SCENE", "--engine", "serial"], '[fit]\niters = "many"\n'),
 ])
 def test_cli_prints_one_line_naming_file_table_and_key(tmp_path, command, text):
     cfg = tmp_path / "run.toml"
@@ -110,6 +111,6 @@ def test_cli_prints_one_line_naming_file_table_and_key(tmp_path, command, text):
     r = subprocess.run([sys.executable, "-m", "fastunc.cli", *args, "--config", str(cfg), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True)
     assert r.returncode == 2, r.stderr
-    table = "[fit] " if command[0] == "pipeline" else ""
+    table = "" if command[0] == "fit" else "[fit] "
     assert r.stderr.strip() == f"fastunc: error: {cfg}: {table}iters: expected an integer, got 'many'"
     assert not (tmp_path / "o").exists()
