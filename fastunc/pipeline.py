@@ -142,7 +142,7 @@ class PipelineConfig:
         kwargs = check_fields(cls, copy.deepcopy(d), where)
         for s in SECTIONS:  # each table against its stage's config class: a wrong type names file, table and key
             if s in kwargs:
-                check_fields(_TABLE_CLASSES()[s], kwargs[s], where, f"[{s}] ")
+                check_fields(_table_classes()[s], kwargs[s], where, f"[{s}] ")
         return cls(**kwargs)
 
     def merged(self, other: dict) -> "PipelineConfig":
@@ -172,7 +172,7 @@ class PipelineConfig:
 # stage configs
 
 
-def _TABLE_CLASSES() -> dict:
+def _table_classes() -> dict:
     """The config class each stage table of :class:`PipelineConfig` holds fields of."""
     from .candidates import CandidateConfig
     from .fit import FitConfig

@@ -16,7 +16,7 @@ from fastunc.demo_scene import DemoSceneConfig
 from fastunc.fit import FitConfig
 from fastunc.localize import LocalizeConfig
 from fastunc.nerf_eval import EvalConfig
-from fastunc.pipeline import SECTIONS, PipelineConfig, _TABLE_CLASSES
+from fastunc.pipeline import SECTIONS, PipelineConfig, _table_classes
 from fastunc.render_views import RenderConfig
 from fastunc.scene_view import CloudConfig
 from fastunc.scr_net import NetConfig
@@ -62,8 +62,8 @@ def test_every_field_of_every_config_refuses_a_wrong_type_naming_the_key():
 def test_every_field_of_every_pipeline_table_is_checked_when_the_file_is_read():
     # the real path of `fastunc pipeline --config run.toml` and `fastunc sweep --config`: the tables are
     # checked against their stages' configs before any stage runs, nested tables (fit.march) included
-    assert set(_TABLE_CLASSES()) == set(SECTIONS)
-    for section, cls in _TABLE_CLASSES().items():
+    assert set(_table_classes()) == set(SECTIONS)
+    for section, cls in _table_classes().items():
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             for bad in wrong_values(hints[f.name]):
