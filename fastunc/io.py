@@ -75,7 +75,10 @@ def describe_os_error(e: OSError, path=None) -> str:
     E.g. ``cannot write runs/a/checkpoint.pt: no space left on device; free some space or choose another
     output folder, then run the command again (with --resume where it has one: it continues from the last
     checkpoint)``."""
-    path = Path(path if path is not None else (e.filename or "?"))
+    advice_tail = "then run the command again (with --resume where it has one: it continues from the last checkpoint)"
+    if path is None and not e.filename:  # an OS error that names no file: its own words
+        return f"{str(e) or type(e).__name__}; {_ADVICE.get(e.errno, 'fix the cause')}, {advice_tail}"
+    path = Path(path if path is not None else e.filename)
     cause = (e.strerror or str(e)).rstrip(".").lower() if e.errno else str(e)
     if e.errno in (errno.ENOTDIR, errno.EEXIST):
         block = _in_the_way(path)
@@ -87,9 +90,7 @@ def describe_os_error(e: OSError, path=None) -> str:
         cause = f"its folder {path.parent} is gone"
     elif e.errno in (errno.EACCES, errno.EPERM):
         cause = f"permission denied ({cause})" if "permission" not in cause else cause
-    advice = _ADVICE.get(e.errno, "fix the cause")
-    return (f"cannot write {path}: {cause}; {advice}, then run the command again (with --resume where it has "
-            "one: it continues from the last checkpoint)")
+    return f"cannot write {path}: {cause}; {_ADVICE.get(e.errno, 'fix the cause')}, {advice_tail}"
 
 
 def make_dirs(path) -> Path:

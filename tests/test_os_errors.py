@@ -170,3 +170,22 @@ def test_output_error_names_the_path_survives_pickling_and_cleans_up(tmp_path, m
     monkeypatch.setattr(fastunc.io.os, "replace", vanish)
     with pytest.raises(OutputError, match=r"cannot write .*a\.txt: its folder .*d is gone"):
         atomic_write_text(tmp_path / "d" / "a.txt", "hello")
+
+
+def test_an_os_error_outside_fastunc_io_is_one_line_too(tmp_path, capsys, monkeypatch):
+    # a write that does not go through fastunc.io (a library's own file, a folder made by hand) reaches the
+    # CLI's entry as a bare OSError: the same one line, exit 1
+    import fastunc.fit
+
+    (tmp_path / "f").write_text("x")
+
+    def raw(cfg, resume=False):
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(tmp_path / "f" / "run"))
+
+    monkeypatch.setattr(fastunc.fit, "fit", raw)
+    assert main(["fit", "--out", str(tmp_path / "f" / "run")]) == 1
+    one_error_line(capsys, str(tmp_path / "f" / "run"), f"{tmp_path / 'f'} is a file, not a folder")
+    monkeypatch.setattr(fastunc.fit, "fit", lambda cfg, resume=False: (_ for _ in ()).throw(OSError("no errno")))
+    assert main(["fit"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fastunc: error: no errno; fix the cause") and "\n" not in err
