@@ -13,6 +13,7 @@ import logging
 import sys
 
 from . import __version__
+from .io import OutputError, describe_os_error
 
 #: Command -> the module whose ``register_cli(subparsers)`` adds it, in help order.
 COMMANDS: dict[str, str] = {
@@ -64,9 +65,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except OutputError as e:  # an output the OS refused (disk full, permissions, a file in the way): fastunc.io
+        print(f"fastunc: error: {e}", file=sys.stderr)
+        return 1
     except (ValueError, FileNotFoundError) as e:  # user errors: bad options, missing files
         print(f"fastunc: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # any other write the OS refused, outside fastunc.io
+        print(f"fastunc: error: {describe_os_error(e)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fastunc: interrupted", file=sys.stderr)
         return 130

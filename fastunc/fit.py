@@ -43,12 +43,16 @@ Run folder (``--out``): ``config.json`` (resolved), ``checkpoint.pt`` (atomic; m
 grid, iteration), ``metrics.json``, ``preview/*.png`` (held-out frame: RGB, depth, colour sigma,
 depth sigma, error maps). ``--resume`` continues from ``checkpoint.pt``; all randomness is drawn
 from generators seeded by ``(seed, iteration)``, so a resumed run ends where an uninterrupted
-one would.
+one would: bit for bit in deterministic mode (``deterministic = true``, ``--deterministic`` or
+``FASTUNC_DETERMINISTIC=1``; :mod:`fastunc.determinism`), to rounding otherwise (on more than one thread
+torch's index backward adds in a varying order: two straight 120-step demo fits ended 4.8e-3 apart in the
+hash table's largest relative difference).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import math
@@ -59,7 +63,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .io import atomic_torch_save, atomic_write_json, atomic_write_png, read_json, read_torch
+from .config import from_dict
+from .determinism import deterministic, resolve_deterministic
+from .io import atomic_torch_save, atomic_write_json, atomic_write_png, make_dirs, read_json, read_torch
 from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .poses import write_poses
@@ -137,6 +143,8 @@ class FitConfig:
     log_every: int = 50  # metrics history period
     ckpt_every: int = 500  # checkpoint period
     preview_every: int = 0  # preview period (0 = only at the end)
+    deterministic: bool = False  # bit-identical runs and resumes for a fixed seed and thread count
+    # (fastunc.determinism; $FASTUNC_DETERMINISTIC overrides)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     march: MarchConfig = dataclasses.field(default_factory=MarchConfig)
 
@@ -171,25 +179,11 @@ class FitConfig:
         return self
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "config") -> "FitConfig":
-        """Build from a (possibly partial) dict; unknown keys raise ValueError naming them."""
-        d = dict(d)
-        sub = {"field": FieldConfig, "march": MarchConfig}
-        kwargs = {}
-        names = {f.name for f in dataclasses.fields(cls)}
-        for k, v in d.items():
-            if k not in names:
-                raise ValueError(f"{where}: unknown option {k!r}")
-            if k in sub:
-                if not isinstance(v, dict):
-                    raise ValueError(f"{where}: {k!r} must be a table/object")
-                fnames = {f.name for f in dataclasses.fields(sub[k])}
-                bad = set(v) - fnames
-                if bad:
-                    raise ValueError(f"{where}: unknown option(s) {sorted(bad)} in {k!r}")
-                v = sub[k](**v)
-            kwargs[k] = v
-        return cls(**kwargs)
+    def from_dict(cls, d: dict, where: str = "config", prefix: str = "") -> "FitConfig":
+        """Build from a (possibly partial) dict, every value checked against its field's type (nested
+        ``field`` / ``march`` tables too) by :func:`fastunc.config.check_fields`: an unknown key or a
+        wrong type is a ValueError naming ``where`` and the key."""
+        return from_dict(cls, d, where, prefix)
 
 
 def read_config_file(path) -> dict:
@@ -684,6 +678,9 @@ class _Preview:
 def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=None) -> dict:
     """Train U-NeRF per ``cfg``; returns the summary written to ``metrics.json``.
 
+    With ``cfg.deterministic`` (or ``$FASTUNC_DETERMINISTIC=1``; a resumed run takes its saved config's)
+    the run repeats bit for bit for the same seed and thread count (:mod:`fastunc.determinism`).
+
     ``on_step(iteration, stats)``, if given, is called after every optimisation step (progress
     reporting; raising from it stops training with the last checkpoint kept).
 
@@ -691,6 +688,11 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
         FileNotFoundError / ValueError: bad scene or run folder.
     """
+    with contextlib.ExitStack() as stack:
+        return _fit(cfg, resume, progress, on_step, stack)
+
+
+def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextlib.ExitStack) -> dict:
     cfg.validate()
     init_taichi()
     out = Path(cfg.out)
@@ -708,6 +710,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
         start_it = int(ck["iteration"])
         history = list(ck.get("history", []))
         train_seconds = float(ck.get("train_seconds", 0.0))
+    stack.enter_context(deterministic(resolve_deterministic(cfg.deterministic)))
     scene_path = _resolve_scene(cfg)
     t_load = time.perf_counter()
     scene = load_scene(scene_path, downscale=cfg.downscale, split=cfg.split, every=cfg.every)
@@ -730,7 +733,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             log.info("occupancy prior: %.1f %% of cells from valid depth + %.1f %% along invalid-depth rays "
                      "(%.1f s)", 100 * (grid.occupied_fraction - unseen.float().mean().item()),
                      100 * unseen.float().mean().item(), time.perf_counter() - t_u)
-        out.mkdir(parents=True, exist_ok=True)
+        make_dirs(out)
         atomic_write_json(out / CONFIG, {**asdict(cfg), "scene": str(scene_path)})
     prior = grid.occupied.clone() if not resume else ck["grid"].get("prior", grid.occupied).clone()
     appearance = FrameColorAffine(len(frames)) if cfg.appearance == "affine" else None
@@ -757,6 +760,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
             write_poses(out / REFINED_POSES, poses.refined(data.c2w.double()).numpy(), data.names)
 
     bar = progress_bar(total=cfg.iters, initial=start_it, desc="fit", unit="it", disable=not progress)
+    stack.callback(bar.close)  # also on an error: its message then starts on a line of its own
     stats = {}
     rays_done, t_window = 0, time.perf_counter()
     t0 = time.perf_counter()
@@ -834,7 +838,7 @@ def _fit_cli(args) -> int:
     base = read_config_file(args.config) if args.config else {}
     cfg = FitConfig.from_dict(base, where=args.config or "config")
     for k in ("out", "iters", "downscale", "split", "every", "seed", "backend", "appearance", "pose_refine",
-              "distortion"):
+              "distortion", "deterministic"):
         v = getattr(args, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -865,5 +869,8 @@ def register_cli(sub) -> None:
                         "--no-pose-refine for exact poses, e.g. synthetic scenes; module docstring)")
     p.add_argument("--distortion", type=float,
                    help=f"weight of the distortion loss (default {FitConfig.distortion}; module docstring)")
+    p.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=None,
+                   help="bit-identical runs and resumes for a fixed seed and thread count (default "
+                        f"{'on' if FitConfig.deterministic else 'off'}; $FASTUNC_DETERMINISTIC overrides)")
     p.add_argument("--config", help="JSON or TOML file of FitConfig fields (CLI flags override)")
     p.set_defaults(func=_fit_cli)
