@@ -47,7 +47,7 @@ __all__ = ["__version__", "Localizer", "PoseEstimate"]
 def __getattr__(name: str):
     """``from fastunc import Localizer`` without importing torch for ``fastunc --help``."""
     if name in ("Localizer", "PoseEstimate"):
-        from . import localize
+        from . import localizer
 
-        return getattr(localize, name)
+        return getattr(localizer, name)
     raise AttributeError(f"module 'fastunc' has no attribute {name!r}")

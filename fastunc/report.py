@@ -2,7 +2,7 @@
 from the stage markers and outputs (:mod:`fastunc.stages`). Rewritten on every invocation (it is cheap).
 
 ``report.json``: ``scene``, ``run``, ``config`` (the pipeline config), ``results`` (one row per
-localized net: ``model``, ``net``, ``data``, ``summary`` of :func:`fastunc.localize.summarize_errors`),
+localized net: ``model``, ``net``, ``data``, ``summary`` of :func:`fastunc.localizer.summarize_errors`),
 the ``fit`` / ``candidates`` / ``render`` / ``selection`` summaries, ``figures``, ``stages`` (status and
 seconds of each), ``comparison`` (:func:`comparison`), ``total_stage_seconds`` and
 ``this_invocation_seconds``.

@@ -142,7 +142,7 @@ class QueryEstimates:
     localized), ``t_err_m`` [Q], ``r_err_deg`` [Q] (``inf`` where not localized), ``confidence`` [Q]
     (0 where not localized), ``t95_m`` [Q], the radius that should hold 95 % of translation errors (NaN
     where not localized or for reports written before fastunc had pose uncertainty), and ``summary``, the
-    localize report's (:func:`fastunc.localize.summarize_errors` of those errors, with its timings)."""
+    localize report's (:func:`fastunc.localizer.summarize_errors` of those errors, with its timings)."""
 
     label: str
     ok: np.ndarray

@@ -1,6 +1,6 @@
 """``fastunc scr train|predict``: the command line of E-SCRNet's training (:mod:`fastunc.scr_train`) and
 prediction (:mod:`fastunc.scr_predict`). The training's learning curve (``RUN/curve.jsonl``) is scored
-by localizing the ``--eval-split`` frames (:func:`fastunc.localize.learning_curve_point`), as in the
+by localizing the ``--eval-split`` frames (:func:`fastunc.localizer.learning_curve_point`), as in the
 pipeline's ``scr`` stage.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from .localize import learning_curve_point
+from .localizer import learning_curve_point
 from .scr_predict import PredictConfig, run_predict
 from .scr_train import SPARSE_FRAMES, SPARSE_RESTARTS, TrainConfig, run_train
 

@@ -4,7 +4,7 @@
 The data (frames, targets, rendered views with their masks and κ weights, the batch order) is
 :mod:`fastunc.scr_data`'s; checkpoints and prediction are :mod:`fastunc.scr_predict`'s. The learning
 curve is scored by a function the caller hands :func:`run_train` (the CLI and the pipeline hand it
-:func:`fastunc.localize.learning_curve_point`), so the trainer does not depend on the localizer.
+:func:`fastunc.localizer.learning_curve_point`), so the trainer does not depend on the localizer.
 
 Run folder (self-describing)::
 
@@ -49,7 +49,7 @@ __all__ = ["TrainConfig", "CurvePoint", "run_train", "cycles", "resolve_batch", 
 log = logging.getLogger(__name__)
 
 #: A learning-curve scorer: ``(net in eval mode, scene centre [3], frames) -> {"median_t_cm",
-#: "median_r_deg", "acc_5cm_5deg", "coord_l1_m"}`` (:func:`fastunc.localize.learning_curve_point`).
+#: "median_r_deg", "acc_5cm_5deg", "coord_l1_m"}`` (:func:`fastunc.localizer.learning_curve_point`).
 CurvePoint = Callable[[SCRNet, np.ndarray, list], dict]
 
 

@@ -40,7 +40,7 @@ Configuration (``--config FILE``, JSON or TOML like ``fastunc fit --config``): t
 ``[candidates]`` = :class:`~fastunc.candidates.CandidateConfig`, ``[render]`` =
 :class:`~fastunc.render_views.RenderConfig` (``[render.march]``), ``[scr]`` and ``[finetune]`` =
 :class:`~fastunc.scr_train.TrainConfig` (finetune starts from the ``[scr]`` values), ``[select]`` =
-:class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localize.LocalizeConfig`).
+:class:`~fastunc.select.SelectConfig`, ``[localize]`` = :class:`~fastunc.localizer.LocalizeConfig`).
 Paths and the fields the pipeline sets itself (scene, out, every, downscale, extra, init, ...) are
 refused in the tables.  Command-line flags override the file.  Unless set, the candidate count is
 ``2 k``, finetuning (and the control) takes half the ``[scr]`` steps, and the selection's pixel
@@ -166,7 +166,7 @@ def table_classes() -> dict:
     """The config class each stage table of :class:`PipelineConfig` holds fields of."""
     from .candidates import CandidateConfig
     from .fit import FitConfig
-    from .localize import LocalizeConfig
+    from .localizer import LocalizeConfig
     from .render_views import RenderConfig
     from .scr_train import TrainConfig
     from .select import SelectConfig
@@ -186,7 +186,7 @@ def stage_configs(cfg: PipelineConfig) -> dict:
     """The config object of every stage, with the pipeline's paths and chaining filled in."""
     from .candidates import CandidateConfig
     from .fit import FitConfig
-    from .localize import LocalizeConfig
+    from .localizer import LocalizeConfig
     from .render_views import RenderConfig
     from .scr_train import TrainConfig
     from .select import SelectConfig
@@ -303,7 +303,7 @@ def _stage_render(rc, run: Path) -> dict:
 
 
 def _train(tc) -> dict:
-    from .localize import learning_curve_point
+    from .localizer import learning_curve_point
     from .scr_predict import load_checkpoint
     from .scr_train import cycles, run_train
 

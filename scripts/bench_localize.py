@@ -22,7 +22,7 @@ import numpy as np
 
 from fastunc.bench import machine_info
 from fastunc.io import atomic_write_json
-from fastunc.localize import Localizer
+from fastunc.localizer import Localizer
 from fastunc.scene import evenly_spaced, load_scene, split_names
 
 

@@ -21,7 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from fastunc.localize import LocalizeConfig, learning_curve_point, run_localize
+from fastunc.localize import run_localize
+from fastunc.localizer import LocalizeConfig, learning_curve_point
 from fastunc.io import atomic_write_json, atomic_write_text
 from fastunc.plots import plot_cdf
 from fastunc.scr_data import load_frames

@@ -45,7 +45,8 @@ from pathlib import Path
 import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.localize import LocalizeConfig, learning_curve_point, query_frames, run_localize
+from fastunc.localize import query_frames, run_localize
+from fastunc.localizer import LocalizeConfig, learning_curve_point
 from fastunc.stages import DEMO_SETTINGS, PipelineConfig, stage_configs
 from fastunc.scr_predict import load_checkpoint
 from fastunc.scr_train import cycles, run_train

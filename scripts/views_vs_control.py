@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from fastunc.io import atomic_write_json, atomic_write_text, read_json
-from fastunc.localize import LocalizeConfig, summarize_errors
+from fastunc.localizer import LocalizeConfig, summarize_errors
 from fastunc.plots import COLORS
 from fastunc.scr_predict import load_checkpoint
 from fastunc.scr_train import TrainConfig, plot_curves, read_curve

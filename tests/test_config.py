@@ -14,7 +14,7 @@ from fastunc.candidates import CandidateConfig
 from fastunc.config import check_fields, check_value
 from fastunc.demo_scene import DemoSceneConfig
 from fastunc.fit import FitConfig
-from fastunc.localize import LocalizeConfig
+from fastunc.localizer import LocalizeConfig
 from fastunc.nerf_eval import EvalConfig
 from fastunc.stages import SECTIONS, PipelineConfig, table_classes
 from fastunc.render_views import RenderConfig

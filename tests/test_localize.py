@@ -9,9 +9,10 @@ import pytest
 
 from fastunc import cli
 from fastunc import localize as loc
+from fastunc import localizer as lzr
 from fastunc.demo_scene import make_demo_scene
 from fastunc.geometry import look_at, pose_errors, project, transform_points
-from fastunc.localize import LocalizeConfig, summarize_errors
+from fastunc.localizer import LocalizeConfig, summarize_errors
 from fastunc.pose_solvers import ransac_kabsch, ransac_pnp, select_correspondences
 from fastunc.stages import PipelineConfig, stage_configs
 from fastunc.scr_data import frame_targets
@@ -89,9 +90,9 @@ def test_ransac_kabsch_recovers_pose_with_half_outliers():
     assert not (res.inliers & far).any() and (res.inliers & clean).sum() >= 0.99 * clean.sum()
     # fast: the early stop needs ~52 hypotheses at 50 % inliers (log 0.001 / log(1 - 0.5^3)), so one batch of
     # 64 of the 1000 allowed is drawn; counted, not timed (a loaded host slows the clock, not the count)
-    import fastunc.localize as loc
+    import fastunc.pose_solvers as solvers
 
-    drawn, real_fit = [], loc.rigid_fit_batched
+    drawn, real_fit = [], solvers.rigid_fit_batched
 
     def counting(c_B, w_B):
         if c_B.shape[1] == 3:  # a batch of 3-point hypotheses (the refits take all inliers)
@@ -99,7 +100,7 @@ def test_ransac_kabsch_recovers_pose_with_half_outliers():
         return real_fit(c_B, w_B)
 
     with pytest.MonkeyPatch.context() as m:
-        m.setattr(loc, "rigid_fit_batched", counting)
+        m.setattr(solvers, "rigid_fit_batched", counting)
         again = ransac_kabsch(cam, world, inlier_m=0.03, iterations=1000, batch=64)
     assert again.ok and drawn == [64]
 
@@ -214,8 +215,8 @@ def test_rgbd_localizes_exactly_with_true_coordinates(demo_run, monkeypatch, tmp
     find the query poses (so depth cells, prediction cells and pixels line up), and cells whose
     query depth is invalid are left out of the RGB-D correspondences."""
     scene, run = demo_run
-    net_pred = loc.predict_frame
-    frames = loc.query_frames(LocalizeConfig(run=str(run), scene=str(scene)), loc.load_checkpoint(run)[1])
+    net_pred = lzr.predict_frame
+    frames = loc.query_frames(LocalizeConfig(run=str(run), scene=str(scene)), lzr.load_checkpoint(run)[1])
     truth = {}  # id of the query's image -> [6, 8, 3] true world coordinates of its output cells
     for fr in frames:
         truth[id(fr.rgb)] = frame_targets(fr, np.zeros(3)).coords[4::8, 4::8]
@@ -229,7 +230,7 @@ def test_rgbd_localizes_exactly_with_true_coordinates(demo_run, monkeypatch, tmp
         pred["epistemic"] = rng.uniform(0.1, 1.0, pred["epistemic"].shape).astype(np.float32)
         return pred
 
-    monkeypatch.setattr(loc, "predict_frame", oracle)
+    monkeypatch.setattr(lzr, "predict_frame", oracle)
     for solver in ("kabsch", "pnp"):
         cfg = LocalizeConfig(run=str(run), scene=str(scene), out=str(tmp_path / solver), solver=solver, mode="all",
                              reproj_px=1.0, inlier_m=0.01, plots=False, threads=1, calibrate=False)
@@ -257,14 +258,14 @@ def _oracle_in_order(monkeypatch, frames):
         pred["coords"] = truth[next(calls) % len(truth)]
         return pred
 
-    monkeypatch.setattr(loc, "predict_frame", oracle)
+    monkeypatch.setattr(lzr, "predict_frame", oracle)
 
 
 def test_image_folder_without_pose_or_depth_localizes(demo_run, monkeypatch, tmp_path, capsys):
     """The test frames as bare 2x-size colour images (no pose, no depth, no intrinsics): localized by the CLI
     and the API to their hidden ground truth; errors appear only for the one image given a pose file."""
     scene, run = demo_run
-    frames = loc.query_frames(LocalizeConfig(run=str(run), scene=str(scene)), loc.load_checkpoint(run)[1])
+    frames = loc.query_frames(LocalizeConfig(run=str(run), scene=str(scene)), lzr.load_checkpoint(run)[1])
     photos = tmp_path / "photos"
     photos.mkdir()
     for i, fr in enumerate(frames):
@@ -286,10 +287,10 @@ def test_image_folder_without_pose_or_depth_localizes(demo_run, monkeypatch, tmp
     assert "median_t_cm" not in rep["summary"] and rep["uncertainty"] is None and not (out / "errors.tsv").exists()
     assert (out / "queries.tsv").read_text().count("\n") == 5 and (out / "poses.txt").is_file()
     # the API, from a path and from an array; and a pose file beside one image makes it a ground-truth query
-    lz = loc.Localizer.load(run, calibrate=False, reproj_px=1.0, threads=1)
+    lz = lzr.Localizer.load(run, calibrate=False, reproj_px=1.0, threads=1)
     from fastunc import Localizer
 
-    assert Localizer is loc.Localizer
+    assert Localizer is lzr.Localizer
     est = lz.localize(str(photos / "shot0.png"))
     assert est.ok and est.inliers >= 10 and pose_errors(est.c2w, frames[0].c2w)[1] < 0.005
     np.savetxt(photos / "shot1.pose.txt", frames[1].c2w)
@@ -324,7 +325,7 @@ def test_bad_queries_give_one_line_errors_and_no_outputs(demo_run, tmp_path, cap
     assert "depth is 32x24, the colour image 64x48" in capsys.readouterr().err
     assert cli.main(["localize", str(run), str(tmp_path / "nothing*.png"), *args]) == 2
     assert "no image matches" in capsys.readouterr().err
-    lz = loc.Localizer.load(run, calibrate=False, threads=1)
+    lz = lzr.Localizer.load(run, calibrate=False, threads=1)
     with pytest.raises(ValueError, match="another aspect"):
         lz.localize(np.zeros((64, 64, 3), np.uint8))
 
@@ -334,7 +335,7 @@ def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_r
     calibration queries (held-out training frames, all failures for this 3-step net) keep low. The
     calibration queries are the training split's frames that `every` left out: none is a query."""
     scene, run = demo_run
-    lz = loc.Localizer.load(run, threads=1)
+    lz = lzr.Localizer.load(run, threads=1)
     cal = lz.calibration
     from fastunc.scene import split_names
 
@@ -353,38 +354,42 @@ def test_grey_image_is_not_trusted_and_calibration_never_sees_the_queries(demo_r
     est = lz.localize(np.full((48, 64, 3), 128, np.uint8))
     assert (not est.ok and est.confidence == 0.0) or est.confidence < 0.2, est
     # the cache is reused (same step and settings) and refitted when a setting changes
-    again = loc.Localizer.load(run, threads=1)
+    again = lzr.Localizer.load(run, threads=1)
     assert again.calibration.to_dict() == cal.to_dict()
     # a lever or bounds model is refitted from the cached records: no calibration query is localized again
     monkey = pytest.MonkeyPatch()
-    monkey.setattr(loc.Localizer, "_calibration_records", lambda self: pytest.fail("re-localized"))
-    other = loc.Localizer.load(run, threads=1, calib_lever="inliers", calib_bounds="regression")
+    monkey.setattr(lzr.Localizer, "_calibration_records", lambda self: pytest.fail("re-localized"))
+    other = lzr.Localizer.load(run, threads=1, calib_lever="inliers", calib_bounds="regression")
     monkey.undo()
     assert other.calibration.lever == "inliers" and other.calibration_records == again.calibration_records
     rep = loc.run_localize(LocalizeConfig(run=str(run), scene=str(scene), out=str(tmp_path / "o"), threads=1))
     assert rep["calibration"]["queries_also_calibration"] == [] and rep["uncertainty"]["n_queries"] == 4
     assert (tmp_path / "o" / "reliability.png").is_file()
+    # localizing the training split itself: its held-out frames were calibration queries, and the report says so
+    rep = loc.run_localize(LocalizeConfig(run=str(run), scene=str(scene), split="train", out=str(tmp_path / "t"),
+                                          threads=1, plots=False))
+    assert rep["calibration"]["queries_also_calibration"] == sorted(set(train) - set(train[::4]))
 
 
 def test_read_intrinsics_formats(tmp_path):
     p = tmp_path / "k.txt"
     p.write_text("# fx fy cx cy\n500 510 320 240\n")
-    np.testing.assert_allclose(loc.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    np.testing.assert_allclose(lzr.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
     p.write_text("500 0 320\n0 510 240\n0 0 1\n")
-    np.testing.assert_allclose(loc.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    np.testing.assert_allclose(lzr.read_intrinsics(p), [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
     p.write_text("500 five 320 240\n")
     with pytest.raises(ValueError, match="k.txt:1"):
-        loc.read_intrinsics(p)
+        lzr.read_intrinsics(p)
 
 
 def test_calibration_subset():
     real = [{"source": "real", "ok": True}] * 30
-    rendered = [{"source": "rendered", "ok": True}] * loc.MIN_RENDERED
-    assert loc.calibration_subset(real + rendered, "auto") == rendered
-    assert loc.calibration_subset(real + rendered[:-1], "auto") == real + rendered[:-1]  # too few views: all
-    assert loc.calibration_subset(real + rendered, "real") == real
-    assert len(loc.calibration_subset(real + rendered, "all")) == 30 + loc.MIN_RENDERED
+    rendered = [{"source": "rendered", "ok": True}] * lzr.MIN_RENDERED
+    assert lzr.calibration_subset(real + rendered, "auto") == rendered
+    assert lzr.calibration_subset(real + rendered[:-1], "auto") == real + rendered[:-1]  # too few views: all
+    assert lzr.calibration_subset(real + rendered, "real") == real
+    assert len(lzr.calibration_subset(real + rendered, "all")) == 30 + lzr.MIN_RENDERED
     with pytest.raises(ValueError, match="calib_sources"):
-        loc.calibration_subset(real, "test")
+        lzr.calibration_subset(real, "test")
     with pytest.raises(ValueError, match="calib_sources"):
         LocalizeConfig(run="r", calib_sources="test")

@@ -18,7 +18,7 @@ from fastunc.demo_scene import make_demo_scene
 from fastunc.fit import load_run
 from fastunc.geometry import project
 from fastunc.io import read_json
-from fastunc.localize import summarize_errors
+from fastunc.localizer import summarize_errors
 from fastunc.pipeline import run_pipeline
 from fastunc.stages import PipelineConfig
 from fastunc.poses import read_pose_matrix

@@ -13,7 +13,8 @@ from fastunc import cli
 import fastunc.scr_train as st
 from fastunc.demo_scene import make_demo_scene
 from fastunc.evidential import kappa_from_variance
-from fastunc.localize import LocalizeConfig, learning_curve_point, run_localize
+from fastunc.localize import run_localize
+from fastunc.localizer import LocalizeConfig, learning_curve_point
 from fastunc.scene import load_scene
 from fastunc.scr_net import NetConfig, SCRNet, count_macs, count_params
 from fastunc.clock import TickClock, use_clock

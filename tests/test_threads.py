@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fastunc.localize import LocalizeConfig
+from fastunc.localizer import LocalizeConfig
 from fastunc.scr_train import TrainConfig
 from fastunc.select import SelectConfig
 from fastunc.threads import available_cores, bind_grant, follow_grant, num_threads, resolve_threads, torch_threads
