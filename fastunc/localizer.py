@@ -85,7 +85,9 @@ class LocalizeConfig:
     sigma_m: float = 0.01  # noise floor of a 3-D pair (m) in the Kabsch covariance
     spread_runs: int = 0  # RANSAC re-runs with other seeds; their distance is the "spread" lever (0 = off)
     calibrate: bool = True  # fit (or reuse) the pose calibration on posed images never queried
-    calib_lever: str = "combined"  # what the confidence is built from (fastunc.pose_calibration.LEVERS)
+    # what the confidence is built from (fastunc.pose_calibration.LEVERS); "covariance": the best mean failure-detection
+    # AUROC over RedKitchen / the demo, RGB / RGB-D and three nets, and never under 0.54 (docs/RESULTS.md)
+    calib_lever: str = "covariance"
     calib_max: int = 200  # calibration queries per source (held-out training frames, unselected views)
     calib_bounds: str = "constant"  # radii scales: "constant" or "regression" on the query's measures
     calib_sources: str = "auto"  # fit on "real" held-out frames, "rendered" unselected views, "all", or "auto"

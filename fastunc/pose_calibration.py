@@ -157,7 +157,7 @@ def _fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 1
 class PoseCalibration:
     """A fitted map from a query's raw measures to its confidence and error bounds (module docstring)."""
 
-    lever: str = "combined"  # one of LEVERS
+    lever: str = "covariance"  # one of LEVERS
     scales: dict = field(default_factory=lambda: {k: 1.0 for k in _RADII})  # raw radius -> calibrated, per radius
     weights: list = field(default_factory=list)  # logistic weights on the standardised features, bias last
     mean: list = field(default_factory=list)  # feature standardisation
@@ -240,7 +240,7 @@ def uncalibrated() -> PoseCalibration:
     return PoseCalibration(lever="covariance", calibrated=False)
 
 
-def fit_calibration(records: list[dict], lever: str = "combined", sources: dict | None = None, *,
+def fit_calibration(records: list[dict], lever: str = "covariance", sources: dict | None = None, *,
                     bounds: str = "constant", quiet: bool = False) -> PoseCalibration:
     """Fit the radii scales and the confidence map on calibration queries with ground truth.
 

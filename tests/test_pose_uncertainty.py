@@ -185,7 +185,7 @@ def test_calibration_recovers_the_scale_and_holds_on_fresh_queries():
     clean = fit_calibration([r for r, _ in _records(rng, 400, 3.0, fail_frac=0.0)])
     assert clean.scales["t68"] == pytest.approx(3.0, rel=0.1) and clean.scales["r68"] == pytest.approx(3.0, rel=0.1)
     cal_data = _records(rng, 1500, 3.0, fail_frac=0.2)
-    cal = fit_calibration([r for r, _ in cal_data])
+    cal = fit_calibration([r for r, _ in cal_data], "combined")
     assert cal.calibrated and 0.1 * cal.n_queries < cal.n_failures < 0.4 * cal.n_queries
     test = []
     for rec, cov in _records(rng, 2000, 3.0, fail_frac=0.2):
