@@ -386,8 +386,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--lever", choices=LEVERS, default=d.calib_lever,
                    help="what the confidence is built from (default %(default)s; docs/RESULTS.md)")
     p.add_argument("--bounds", choices=BOUNDS, default=d.calib_bounds,
-                   help="how the error bounds are calibrated: one scale per radius, or scales regressed on the "
-                        "query's epistemic uncertainty and inliers (default %(default)s)")
+                   help="how the error bounds are calibrated: one scale per radius (constant), scales regressed on "
+                        "the query's measures (regression), or quantiles of the calibration queries weighted by how "
+                        "alike their inlier ratio and covariance are (weighted) (default %(default)s)")
     p.add_argument("--calib-sources", choices=CALIB_SOURCES, default=d.calib_sources,
                    help="calibration queries to fit on: held-out training frames (real), unselected rendered views, "
                         "all, or auto (rendered views when there are 20, else all; default %(default)s)")

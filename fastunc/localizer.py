@@ -89,7 +89,7 @@ class LocalizeConfig:
     # AUROC over RedKitchen / the demo, RGB / RGB-D and three nets, and never under 0.54 (docs/RESULTS.md)
     calib_lever: str = "covariance"
     calib_max: int = 200  # calibration queries per source (held-out training frames, unselected views)
-    calib_bounds: str = "constant"  # radii scales: "constant" or "regression" on the query's measures
+    calib_bounds: str = "constant"  # radii scales: "constant", "regression" on the query's measures, or "weighted"
     calib_sources: str = "auto"  # fit on "real" held-out frames, "rendered" unselected views, "all", or "auto"
 
     def __post_init__(self):

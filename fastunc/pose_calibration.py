@@ -52,7 +52,9 @@ MEASURES = ("n_inliers", "n_corr", "epistemic", "t68_raw_m", "t95_raw_m", "r68_r
             "spread_t_m", "spread_r_deg", "novelty_m")
 _RADII = ("t68", "t95", "r68", "r95")
 #: How the radii scales are fitted (:func:`fit_calibration`).
-BOUNDS = ("constant", "regression")
+BOUNDS = ("constant", "regression", "weighted")
+#: "weighted" bounds: the kernel's width over the calibration queries' standardised measures (:func:`_weighted_features`).
+_WEIGHTED_BANDWIDTH = 0.5
 
 
 def raw_measures(cov_66: np.ndarray) -> dict:
@@ -115,6 +117,42 @@ def _bound_features(rec: dict, cols: list[str]) -> np.ndarray:
     return np.array([1.0] + [v[c] for c in cols])
 
 
+def _weighted_features(rec: dict) -> np.ndarray:
+    """[2] the measures "weighted" bounds compare queries by: log inlier ratio, log raw 68 % translation radius."""
+    return np.array([_log(max(rec["n_inliers"], 1) / max(rec["n_corr"], 1)), _log(rec["t68_raw_m"])])
+
+
+def _fit_weighted_model(loc: list[dict]) -> dict:
+    """The calibration queries' standardised measures and their error / raw-68 %-radius ratios (translation,
+    rotation), for :func:`_query_weights` (weighted split-conformal under covariate shift, Tibshirani et al. 2019)."""
+    F = np.stack([_weighted_features(r) for r in loc])
+    mu, sd = F.mean(0), F.std(0) + 1e-9
+    return {"features": ((F - mu) / sd).tolist(), "mean": mu.tolist(), "std": sd.tolist(),
+            "bandwidth": _WEIGHTED_BANDWIDTH,
+            "ratio_t": [r["t_err_m"] / max(r["t68_raw_m"], 1e-300) for r in loc],
+            "ratio_r": [r["r_err_deg"] / max(r["r68_raw_deg"], 1e-300) for r in loc]}
+
+
+def _query_weights(model: dict, rec: dict) -> np.ndarray | None:
+    """[N + 1] Gaussian-kernel weights of the calibration queries by their measures' distance to this query's, the
+    last for the query itself (its unknown ratio counts as +inf: a query unlike every calibration query gets a
+    wide bound); None if a measure is missing."""
+    f = _weighted_features(rec)
+    if not np.all(np.isfinite(f)):
+        return None
+    z = (f - np.asarray(model["mean"])) / np.asarray(model["std"])
+    d2 = np.sum((np.asarray(model["features"]) - z) ** 2, axis=1)
+    w = np.exp(-0.5 * d2 / model["bandwidth"] ** 2)
+    return np.append(w, 1.0) / (w.sum() + 1.0)
+
+
+def _weighted_quantile(ratios_N: np.ndarray, w: np.ndarray, q: float) -> float:
+    """The ``q`` quantile of ``ratios_N`` with weights ``w[:N]`` and the mass ``w[N]`` at +inf."""
+    order = np.argsort(ratios_N)
+    k = int(np.searchsorted(np.cumsum(w[:-1][order]), q))
+    return float(ratios_N[order][k]) if k < len(order) else math.inf
+
+
 def _fit_bounds_model(loc: list[dict]) -> dict:
     """Per axis: least squares of ``log(error / raw 68 % radius)`` on :data:`_BOUND_FEATURES`, and the 68th / 95th
     percentiles of its residuals (normalised split-conformal: the radius is ``raw · exp(fit + quantile)``)."""
@@ -164,7 +202,8 @@ class PoseCalibration:
     std: list = field(default_factory=list)
     use_spread: bool = False  # the combined lever includes the RANSAC re-run spread
     use_novelty: bool = False  # the combined lever includes the novelty
-    bounds: str = "constant"  # radii scales: "constant" (one per radius) or "regression" (on the query's measures)
+    bounds: str = "constant"  # radii scales: "constant" (one per radius), "regression" (on the query's measures) or
+    # "weighted" (quantiles of the calibration queries weighted by the likeness of their measures)
     bounds_model: dict = field(default_factory=dict)  # "regression": per axis (t, r) its coefficients and quantiles
     calibrated: bool = False  # False: no calibration queries (scales 1, confidence from the raw covariance)
     n_queries: int = 0  # calibration queries (localized or not)
@@ -222,6 +261,14 @@ class PoseCalibration:
         calibrated scales (``bounds = "regression"``: scales that depend on its measures, falling back to the
         constant ones where a measure is missing)."""
         out = {}
+        if self.bounds == "weighted" and self.bounds_model:
+            w = _query_weights(self.bounds_model, rec)
+            if w is not None:
+                for axis, unit in (("t", "m"), ("r", "deg")):
+                    for q in ("68", "95"):
+                        scale = _weighted_quantile(np.asarray(self.bounds_model[f"ratio_{axis}"]), w, int(q) / 100.0)
+                        out[f"{axis}{q}_{unit}"] = float(scale * rec[f"{axis}68_raw_{unit}"])
+                return out
         for axis, unit in (("t", "m"), ("r", "deg")):
             m = self.bounds_model.get(axis) if self.bounds == "regression" else None
             z = _bound_features(rec, m["cols"]) if m else None
@@ -248,7 +295,8 @@ def fit_calibration(records: list[dict], lever: str = "covariance", sources: dic
         records: per query ``ok``, ``t_err_m``, ``r_err_deg`` and the :data:`MEASURES`.
         lever: the confidence's lever (:data:`LEVERS`).
         sources: recorded as is (where the queries came from).
-        bounds: ``"constant"`` radii scales or ``"regression"`` on the query's measures (:meth:`PoseCalibration.radii`).
+        bounds: ``"constant"`` radii scales, ``"regression"`` on the query's measures, or ``"weighted"``: quantiles of
+            the calibration queries weighted by how alike their measures are (:meth:`PoseCalibration.radii`).
         quiet: no warning about few failures (refits for reports).
 
     Returns:
@@ -291,7 +339,8 @@ def fit_calibration(records: list[dict], lever: str = "covariance", sources: dic
                     "determined", fails, len(records))
     return PoseCalibration(lever=lever, scales=scales, weights=w.tolist(), mean=mu.tolist(), std=sd.tolist(),
                            use_spread=use_spread, use_novelty=use_novelty, bounds=bounds,
-                           bounds_model=_fit_bounds_model(loc) if bounds == "regression" else {},
+                           bounds_model=(_fit_bounds_model(loc) if bounds == "regression" else
+                                         _fit_weighted_model(loc) if bounds == "weighted" else {}),
                            calibrated=True, n_queries=len(records), n_failures=fails,
                            sources=sources or {})
 

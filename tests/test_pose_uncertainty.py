@@ -246,3 +246,29 @@ def test_regression_bounds_follow_a_shift_the_constant_scale_misses():
     assert PoseCalibration.from_dict(reg.to_dict()).radii(test[0]) == reg.radii(test[0])
     with pytest.raises(ValueError, match="bounds"):
         fit_calibration(cal_recs, bounds="magic")
+
+
+def test_weighted_bounds_follow_a_shift_within_the_calibration_queries():
+    """Errors grow as the inlier ratio falls; the calibration queries span all ratios, the test queries only the
+    low ones: the constant scale undercovers them, quantiles weighted by measure likeness come close to 68 / 95."""
+    rng = np.random.default_rng(9)
+
+    def draw(n, lo, hi):
+        recs = []
+        for rec, _ in _records(rng, n, 1.0, fail_frac=0.0):
+            n_inl = int(rng.integers(lo, hi))
+            grow = (480 / n_inl) ** 1.5
+            rec.update(n_inliers=n_inl, t_err_m=rec["t_err_m"] * grow, r_err_deg=rec["r_err_deg"] * grow)
+            recs.append(rec)
+        return recs
+
+    cal_recs, test = draw(2000, 40, 480), draw(1000, 40, 80)
+    const, weighted = fit_calibration(cal_recs, bounds="constant"), fit_calibration(cal_recs, bounds="weighted")
+    b_const, b_w = bound_coverage(test, const), bound_coverage(test, weighted)
+    assert b_const["t68"] < 50 and b_const["r95"] < 85, b_const
+    # the kernel's width mixes in neighbours with smaller errors (a bias, not a guarantee): much closer, not exact
+    assert abs(b_w["t68"] - 68) < 10 and abs(b_w["t68"] - 68) + 15 < abs(b_const["t68"] - 68), (b_w, b_const)
+    assert abs(b_w["t95"] - 95) < 4 and abs(b_w["r95"] - 95) < 4, b_w
+    # a query unlike every calibration query (its own weight dominates): an infinite bound, not a confident one
+    odd = {**test[0], "n_inliers": 479, "t68_raw_m": 1e3}
+    assert weighted.radii(odd)["t95_m"] == float("inf")
