@@ -37,6 +37,17 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 BLANK_FOREGROUND = 0.03
 #: Seconds between the screenshots that must agree, and by how much (foreground fraction) they may differ.
 SETTLE_S, SETTLED_DELTA = 2.0, 0.01
+#: JavaScript that removes the page's "Software WebGL rendering detected" notice (software GL, headless): a
+#: screenshot shows the viewer, not a warning about the machine that took it. Returns how many it removed.
+HIDE_NOTICES = """(() => { let n = 0;
+  for (const el of document.querySelectorAll('*')) {
+    if (el.childElementCount === 0 && el.textContent.trim() === 'Software WebGL rendering detected') {
+      let card = el;  // up to the card that holds the notice's close button
+      for (let i = 0; i < 10 && card.parentElement && !card.querySelector('button'); i++) card = card.parentElement;
+      card.remove(); n++;
+    }
+  }
+  return n; })()"""
 LOCAL_URL = re.compile(r"^(https?|wss?)://(127\.0\.0\.1|localhost)(:\d+)?(/|$)|^(data|blob|chrome|about):")
 
 
@@ -127,6 +138,7 @@ def chromium_screenshot(url: str, out, *, size: tuple[int, int] = (1400, 860), w
             # shows something and two shots SETTLE_S apart agree, or the deadline passes
             last = None
             while True:
+                cdp.call("Runtime.evaluate", expression=HIDE_NOTICES)
                 png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
                 frac = canvas_stats(png)["foreground_fraction"]
                 settled = last is not None and frac > BLANK_FOREGROUND and abs(frac - last) < SETTLED_DELTA
