@@ -1,28 +1,46 @@
 #!/usr/bin/env python
-"""Crash-resume harness: SIGKILL a stage at random points after its first checkpoint, resume it, compare.
+"""Crash-resume harness: SIGKILL a stage at random points, resume it, compare with an uninterrupted run.
 
-    python scripts/crash_resume.py [--stages fit,scr] [--kills 3] [--seed 0] [--out DIR] [--json PATH]
+    python scripts/crash_resume.py [--stages fit,scr,render,pipeline] [--kills 3] [--seed 0] [--out DIR] [--json PATH]
 
-Stages (on a small demo scene, tiny iteration counts):
+Stages (on small demo scenes, tiny iteration counts):
 
 * ``fit``: ``fastunc fit --deterministic`` (FitConfig.deterministic; camera refinement and per-frame colour on,
   as the defaults) with a checkpoint every few steps;
-* ``scr``: E-SCRNet training (``fastunc scr train``'s ``run_train``) on one thread (``threads = 1``).
+* ``scr``: E-SCRNet training (``fastunc scr train``'s ``run_train``) on one thread (``threads = 1``);
+* ``render``: ``fastunc render FIT --candidates poses.txt --out DIR`` (24 candidate views of a tiny fit, 80 x 60);
+* ``pipeline``: ``fastunc pipeline SCENE --out RUN --engine serial --config CFG`` (:data:`PIPE_SCRIPT` on a
+  64 x 48 scene; in-process stages, nets on one thread, the fit deterministic).
 
-For each stage: one uninterrupted run; then per kill point a fresh run, started as its own process, is
-killed with SIGKILL a random delay after its first checkpoint appeared (uniform in ``[0, --window]`` s,
-drawn from ``--seed``) and resumed (``--resume``) to the end; its final checkpoint is compared with the
-uninterrupted run's tensor by tensor (model, optimiser state, per-frame corrections): ``identical`` is
-bit-for-bit equality.  A kill that comes after the run already ended is reported as ``killed: false``
-(the resume then has nothing to do).  Threads: one for E-SCRNet; the fit uses ``$FASTUNC_THREADS`` or
-the cores (deterministic mode repeats bit for bit at a fixed count).  Writes a JSON, prints a table;
-exit status 0 when every resumed run matched.
+fit, scr: one uninterrupted run; then per kill point a fresh run, started as its own process, is killed with
+SIGKILL a random delay after its first checkpoint appeared (uniform in ``[0, --window]`` s, drawn from
+``--seed``) and resumed (``--resume``) to the end; its final checkpoint is compared with the uninterrupted
+run's tensor by tensor (model, optimiser state, per-frame corrections): ``identical`` is bit-for-bit equality.
+A kill that comes after the run already ended is reported as ``killed: false`` (the resume then has nothing
+to do).
+
+render: killed after its first view's colour PNG appeared plus a random share (0-0.9) of the rest of the
+uninterrupted render's time, then the same command again; every ``frames/`` file compared (PNGs and poses
+byte for byte, the ``unc.npz`` arrays bit for bit: the zip headers carry a write time) and ``summary.json``
+without :data:`RENDER_VOLATILE` (timings and the rendered / skipped counts of the invocation).
+
+pipeline: killed either right after a random stage's marker ``RUN/stages/STAGE.json`` appeared (between
+stages) or at a random share of the uninterrupted run's time, then the same command again; compared:
+``report.json``, ``select/selection.json`` and each net's ``localize/NET/*.json`` without timing keys
+(:data:`REPORT_VOLATILE`; run paths replaced), each ``localize/NET/poses.txt`` byte for byte; and the
+re-run's stage lines against the markers present at the kill: every complete stage skipped with its marker
+untouched, none skipped that was not complete, every marker there at the end.
+
+Threads: one for E-SCRNet; the fit uses ``$FASTUNC_THREADS`` or the cores (deterministic mode repeats bit
+for bit at a fixed count).  Writes a JSON, prints a Markdown table (one row per kill point, then one per
+stage); exit status 0 when every resumed run matched and left no temporary file.
 """
 
 import argparse
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -42,6 +60,10 @@ SCR_TINY = {"steps": 60, "every": 1, "downscale": 1, "width": 16, "head_width": 
 def _child(stage: str, cfg_path: str, resume: bool) -> int:
     """Run one stage in this process (the harness starts and kills it)."""
     cfg = json.loads(Path(cfg_path).read_text())
+    if "argv" in cfg:  # render, pipeline: the command line as a user types it
+        from fastunc.cli import main as cli_main
+
+        return cli_main(cfg["argv"])
     if stage == "fit":
         from fastunc.fit import FitConfig, fit
 
@@ -162,11 +184,343 @@ def run_stage(stage: str, scene: Path, root: Path, delays: list[float]) -> list[
     return rows
 
 
+# ----------------------------------------------------------------------------------------------
+# render and the pipeline: run as the CLI, killed at a random time into the run
+
+RENDER_TINY = {"candidates": 24, "width": 80, "height": 60}
+#: The pipeline on the 40 x 30 scene: every 2nd of 16 training frames, a few dozen steps everywhere (as
+#: tests/test_pipeline.py's TINY); single-threaded nets, checkpoints often so kills land between them.
+PIPE_TINY = {
+    "every": 2, "k": 3,
+    "fit": {"iters": 30, "batch_rays": 1024, "grid_resolution": 32, "grid_warmup": 10, "grid_update_every": 10,
+            "ckpt_every": 10, "log_every": 10, "deterministic": True,
+            "field": {"n_levels": 8, "log2_table_size": 14, "base_resolution": 8, "finest_resolution": 128,
+                      "hidden": 32, "color_hidden": 32},
+            "march": {"step": 0.02, "guide_step": 0.01, "max_samples": 128}},
+    "candidates": {"n": 6},
+    "render": {"previews": False},
+    "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "ckpt_every": 10, "log_every": 10,
+            "threads": 1},
+    "finetune": {"steps": 20, "ckpt_every": 10},
+    "select": {"threads": 1, "max_depth_var": 10.0, "max_color_var": 10.0},
+    "localize": {"iterations": 200, "threads": 1},
+}
+#: The script's pipeline (a 64 x 48 scene of 12 training frames, every 3rd): nets trained long enough that some
+#: test queries localize (poses.txt written) and views are selected (min_reliable_fraction 0: the tiny fit's
+#: views are noisy), so the finetuning trains on rendered views
+PIPE_SCRIPT = {**PIPE_TINY, "every": 3,
+               "scr": {**PIPE_TINY["scr"], "steps": 200, "width": 16, "head_width": 32, "ckpt_every": 50},
+               "finetune": {"steps": 60, "ckpt_every": 20},
+               "select": {**PIPE_TINY["select"], "min_reliable_fraction": 0.0}}
+#: summary.json's aggregate fields that describe the invocation rather than the views: timings and how many
+#: views this invocation rendered (a resumed render re-reads the views its killed run wrote)
+RENDER_VOLATILE = ("render_seconds", "rays_per_s", "views_per_minute", "n_rendered", "n_skipped")
+#: report.json keys left out of the comparison: timings (keys ending so) and the per-stage ran/skipped table
+#: (checked on the markers instead)
+REPORT_VOLATILE = ("stages", "seconds", "_seconds", "_s", "ms", "_ms", "_ms_mean", "_ms_median",
+                   "views_per_minute", "finished")
+STAGE_NAMES = ("fit", "scr", "render", "pipeline")
+PIPE_ORDER = ("fit", "candidates", "render", "scr", "select", "finetune", "control", "localize")
+
+
+def _cli_config(path: Path, argv: list[str]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"argv": [str(a) for a in argv]}))
+    return path
+
+
+def render_setup(scene: Path, root: Path) -> tuple[Path, Path]:
+    """A tiny deterministic fit and a candidates file for the render kills (made once under ``root/render``)."""
+    fit_run, poses = root / "render" / "fit", root / "render" / "poses.txt"
+    if not (fit_run / "checkpoint.pt").is_file():
+        _finish(_start("fit", _config("fit", scene, fit_run), resume=False), "fit for render")
+    if not poses.is_file():
+        cfg = _cli_config(root / "render" / "candidates.json",
+                          ["candidates", fit_run, "-n", RENDER_TINY["candidates"], "--out", poses])
+        _finish(_start("cli", cfg, resume=False), "candidates for render")
+    return fit_run, poses
+
+
+def _render_argv(fit_run: Path, poses: Path, out: Path) -> list:
+    return ["render", fit_run, "--candidates", poses, "--out", out, "--width", RENDER_TINY["width"],
+            "--height", RENDER_TINY["height"]]
+
+
+def _json_strip(x, volatile: tuple[str, ...], paths: dict[str, str]):
+    """``x`` without the ``volatile`` keys (anywhere), run-folder paths replaced by a placeholder."""
+    if isinstance(x, dict):  # a volatile key starting with "_" is a suffix
+        return {k: _json_strip(v, volatile, paths) for k, v in x.items()
+                if k not in volatile and not any(v_.startswith("_") and k.endswith(v_) for v_ in volatile)}
+    if isinstance(x, list):
+        return [_json_strip(v, volatile, paths) for v in x]
+    if isinstance(x, str):
+        for a, b in paths.items():
+            x = x.replace(a, b)
+    return x
+
+
+def _first_difference(a, b, where="") -> str | None:
+    if type(a) is not type(b):
+        return f"{where}: {a!r} != {b!r}"
+    if isinstance(a, dict):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                return f"{where}.{k}: only in {'straight' if k in a else 'resumed'}"
+            d = _first_difference(a[k], b[k], f"{where}.{k}")
+            if d:
+                return d
+        return None
+    if isinstance(a, list):
+        if len(a) != len(b):
+            return f"{where}: length {len(a)} != {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            d = _first_difference(x, y, f"{where}[{i}]")
+            if d:
+                return d
+        return None
+    same = a == b or (isinstance(a, float) and a != a and b != b)  # NaN matches NaN
+    return None if same else f"{where}: {a!r} != {b!r}"
+
+
+def compare_render(a: Path, b: Path) -> dict:
+    """Two render folders: every view's colour and depth PNG and pose bytes, its uncertainty arrays bit for bit
+    (the npz's zip headers carry a write time, so the arrays, not the file bytes), and summary.json without
+    :data:`RENDER_VOLATILE` and the output path."""
+    import numpy as np
+
+    fa, fb = a / "frames", b / "frames"
+    names = sorted(p.name for p in fa.iterdir())
+    diffs = []
+    if names != sorted(p.name for p in fb.iterdir()):
+        diffs.append("frames/: different file lists")
+    n = 0
+    for name in names:
+        if not (fb / name).is_file():
+            continue
+        n += 1
+        if name.endswith(".npz"):
+            with np.load(fa / name) as za, np.load(fb / name) as zb:
+                if sorted(za.files) != sorted(zb.files) or not all(
+                        za[k].dtype == zb[k].dtype and np.array_equal(za[k], zb[k]) for k in za.files):
+                    diffs.append(f"frames/{name}: arrays differ")
+        elif (fa / name).read_bytes() != (fb / name).read_bytes():
+            diffs.append(f"frames/{name}: bytes differ")
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    sa.pop("out"), sb.pop("out")  # the output folder's own path
+    sa, sb = _json_strip(sa, RENDER_VOLATILE, {}), _json_strip(sb, RENDER_VOLATILE, {})
+    d = _first_difference(sa, sb, "summary.json")
+    if d:
+        diffs.append(d)
+    return {"identical": not diffs, "files_compared": n, "differences": diffs[:10],
+            "views": len(sb["views"])}
+
+
+def _markers(run: Path) -> dict[str, int]:
+    """Complete stages of a pipeline run folder: {stage: its marker's mtime in ns}."""
+    d = run / "stages"
+    if not d.is_dir():
+        return {}
+    return {p.stem: p.stat().st_mtime_ns for p in d.glob("*.json") if not p.stem.endswith(".started")}
+
+
+def _pipe_argv(scene: Path, run: Path, cfg: Path) -> list:
+    return ["pipeline", scene, "--out", run, "--engine", "serial", "--config", cfg]
+
+
+def _stage_events(stderr: str) -> dict[str, str]:
+    """The pipeline's stage lines -> {stage: skipped | ran | resumed}."""
+    ev = {}
+    for line in stderr.splitlines():
+        m = re.match(r"\[pipeline\] \d+/\d+ (\w+): (.*)", line)
+        if not m:
+            continue
+        stage, what = m.groups()
+        if what.startswith("complete, skipped"):
+            ev[stage] = "skipped"
+        elif what.startswith("resuming"):
+            ev[stage] = "resumed"
+        elif "running" in what:
+            ev[stage] = "ran"
+    return ev
+
+
+def compare_pipeline(a: Path, b: Path) -> dict:
+    """report.json and each net's localize/NET/report.json and queries.json (without :data:`REPORT_VOLATILE`,
+    run paths replaced), every net's localized poses.txt byte for byte and the selection."""
+    diffs = []
+    jsons = ["report.json", "select/selection.json"] + sorted(
+        str(p.relative_to(a)) for p in (a / "localize").glob("*/*.json"))
+    for rel in jsons:
+        if not (b / rel).is_file():
+            diffs.append(f"{rel}: missing")
+            continue
+        ra = _json_strip(json.loads((a / rel).read_text()), REPORT_VOLATILE, {str(a): "RUN"})
+        rb = _json_strip(json.loads((b / rel).read_text()), REPORT_VOLATILE, {str(b): "RUN"})
+        d = _first_difference(ra, rb, rel)
+        if d:
+            diffs.append(d)
+    poses = sorted(p.relative_to(a) for p in (a / "localize").rglob("poses.txt"))
+    for p in poses:
+        if not (b / p).is_file() or (a / p).read_bytes() != (b / p).read_bytes():
+            diffs.append(f"{p}: differs")
+    return {"identical": not diffs, "json_files": len(jsons), "poses_files": len(poses), "differences": diffs[:10]}
+
+
+def _wait_kill(p: subprocess.Popen, ready, delay: float, poll: float = 0.02) -> tuple[bool, float]:
+    """Wait until ``ready()`` (or the end), then ``delay`` s; SIGKILL the child if still running."""
+    t0 = time.perf_counter()
+    while not ready() and p.poll() is None:
+        time.sleep(poll)
+    time.sleep(delay)
+    killed = p.poll() is None
+    if killed:
+        os.kill(p.pid, signal.SIGKILL)  # the child this harness started, by its pid
+    p.communicate()
+    return killed, time.perf_counter() - t0
+
+
+def _timed(stage, cfg, what, ready=None) -> tuple[float, float | None]:
+    """An uninterrupted run: its wall time and when ``ready()`` first held."""
+    t0, at = time.perf_counter(), None
+    p = _start(stage, cfg, resume=False)
+    while p.poll() is None:
+        if at is None and ready is not None and ready():
+            at = time.perf_counter() - t0
+        time.sleep(0.02)
+    _finish(p, what)
+    return time.perf_counter() - t0, at
+
+
+def run_render(scene: Path, root: Path, fractions: list[float]) -> list[dict]:
+    """``fastunc render`` uninterrupted, then per kill point a fresh render SIGKILLed after its first view is
+    written plus ``fraction`` of the rest of the uninterrupted run's time, re-run (the same command), compared."""
+    fit_run, poses = render_setup(scene, root)
+    straight = root / "render" / "straight"
+    first = lambda d: (lambda: (d / "frames").is_dir() and any((d / "frames").glob("*.color.png")))  # noqa: E731
+    total, at = _timed("cli", _cli_config(root / "render" / "straight.json", _render_argv(fit_run, poses, straight)),
+                       "render (uninterrupted)", first(straight))
+    at = at if at is not None else total
+    print(f"[crash_resume] render: uninterrupted run {total:.1f} s (first view at {at:.1f} s)", file=sys.stderr,
+          flush=True)
+    rows = []
+    for i, f in enumerate(fractions):
+        out = root / "render" / f"kill{i}"
+        cfg = _cli_config(root / "render" / f"kill{i}.json", _render_argv(fit_run, poses, out))
+        delay = f * max(total - at, 0.0)
+        killed, _ = _wait_kill(_start("cli", cfg, resume=False), first(out), delay)
+        views_at_kill = len(list((out / "frames").glob("*.color.png"))) if (out / "frames").is_dir() else 0
+        leftovers = sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp*"))
+        _finish(_start("cli", cfg, resume=False), "render re-run after a kill")
+        row = {"stage": "render", "delay_s": round(delay, 3), "killed": killed, "views_at_kill": views_at_kill,
+               "temp_files_left": leftovers, **compare_render(straight, out)}
+        rows.append(row)
+        print(f"[crash_resume] render kill {i}: +{delay:.2f} s, killed={killed} with {views_at_kill}/"
+              f"{row['views']} views, identical={row['identical']} {row['differences'][:2]}", file=sys.stderr,
+              flush=True)
+    return rows
+
+
+def run_pipeline_kills(scene: Path, root: Path, points: list, config: dict | None = None) -> list[dict]:
+    """``fastunc pipeline --engine serial`` uninterrupted, then per kill point a fresh run SIGKILLed either a
+    fraction (a float in [0, 1)) of the uninterrupted run's time in, or right after a stage's marker appeared
+    (``"after:STAGE"``: between stages), and re-run (the same command): the final outputs compared, and the
+    re-run's stage lines checked against the markers present at the kill: every complete stage skipped (its
+    marker untouched), every other stage run or resumed."""
+    cfg = root / "pipeline" / "config.json"
+    cfg.parent.mkdir(parents=True, exist_ok=True)
+    cfg.write_text(json.dumps(PIPE_TINY if config is None else config))
+    straight = root / "pipeline" / "straight"
+    total, _ = _timed("cli", _cli_config(root / "pipeline" / "straight.json", _pipe_argv(scene, straight, cfg)),
+                      "pipeline (uninterrupted)")
+    print(f"[crash_resume] pipeline: uninterrupted run {total:.1f} s", file=sys.stderr, flush=True)
+    rows = []
+    for i, pt in enumerate(points):
+        run = root / "pipeline" / f"kill{i}"
+        ccfg = _cli_config(root / "pipeline" / f"kill{i}.json", _pipe_argv(scene, run, cfg))
+        if isinstance(pt, str):  # after:STAGE
+            stage = pt.split(":", 1)[1]
+            ready, delay = (lambda s=stage, r=run: (r / "stages" / f"{s}.json").is_file()), 0.0
+        else:
+            ready, delay = (lambda: True), pt * total
+        killed, _ = _wait_kill(_start("cli", ccfg, resume=False), ready, delay)
+        done = _markers(run)
+        started = sorted(p.name[:-len(".started.json")] for p in (run / "stages").glob("*.started.json")) \
+            if (run / "stages").is_dir() else []
+        r = _start("cli", ccfg, resume=False)
+        _, err = r.communicate()
+        if r.returncode != 0:
+            raise RuntimeError(f"pipeline re-run after a kill failed (exit {r.returncode}):\n{err[-2000:]}")
+        ev = _stage_events(err)
+        after = _markers(run)
+        complete = [s for s in PIPE_ORDER if s in done and s != "scene"]
+        rerun_finished = [s for s in complete if ev.get(s) != "skipped" or after.get(s) != done[s]]
+        skipped_unfinished = [s for s in PIPE_ORDER if s not in done and ev.get(s) == "skipped"]
+        missing = [s for s in PIPE_ORDER if s not in after]
+        row = {"stage": "pipeline", "kill": pt if isinstance(pt, str) else f"{pt:.2f} of the run",
+               "delay_s": round(delay, 3), "killed": killed, "complete_at_kill": complete,
+               "started_at_kill": started, "rerun": ev, "rerun_finished": rerun_finished,
+               "skipped_unfinished": skipped_unfinished, "markers_missing_after": missing,
+               "temp_files_left": sorted(str(p.relative_to(run)) for p in run.rglob("*.tmp*")),
+               **compare_pipeline(straight, run)}
+        row["identical"] = row["identical"] and not (rerun_finished or skipped_unfinished or missing)
+        rows.append(row)
+        print(f"[crash_resume] pipeline kill {i} ({row['kill']}): killed={killed}, complete {complete}, "
+              f"started {started}; re-run {ev}; identical={row['identical']} {row['differences'][:2]}",
+              file=sys.stderr, flush=True)
+    return rows
+
+
+def _at_kill(r: dict) -> str:
+    if r["stage"] == "render":
+        return f"{r['views_at_kill']}/{r['views']} views written"
+    if r["stage"] == "pipeline":
+        return f"complete: {','.join(r['complete_at_kill']) or '-'}; started: {','.join(r['started_at_kill']) or '-'}"
+    return f"checkpoint step {r['checkpoint_step_at_kill']} (final {r['final_step']})"
+
+
+def _point(r: dict) -> str:
+    if r["stage"] == "pipeline" and r["kill"].startswith("after:"):
+        return f"when the {r['kill'][6:]} marker appeared"
+    if r["stage"] == "pipeline":
+        return f"{r['delay_s']} s in ({r['kill']})"
+    if r["stage"] == "render":
+        return f"{r['delay_s']} s after the 1st view"
+    return f"{r['delay_s']} s after the 1st checkpoint"
+
+
+def _compared(r: dict) -> str:
+    if r["stage"] == "render":
+        return f"{r['files_compared']} frame files + summary.json"
+    if r["stage"] == "pipeline":
+        ran = ",".join(s for s in PIPE_ORDER if r["rerun"].get(s) in ("ran", "resumed"))
+        return f"{r['json_files']} JSON + {r['poses_files']} poses.txt; re-run ran {ran or '-'}"
+    return f"{r['tensors']} tensors"
+
+
+def table(rows: list[dict]) -> str:
+    """The Markdown table of a report's rows: one per kill point, then one per stage."""
+    out = ["| stage | kill point | killed | state at the kill | compared | identical |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        why = "" if r["identical"] else " (" + "; ".join(
+            r.get("differences", [])[:2] + [f"{k}: {r[k]}" for k in ("rerun_finished", "skipped_unfinished",
+                                                                      "markers_missing_after") if r.get(k)]
+            + ([f"worst {r['worst']} {r['max_abs_diff']:.2e}"] if r.get("worst") else [])) + ")"
+        out.append(f"| {r['stage']} | {_point(r)} | {r['killed']} | {_at_kill(r)} | {_compared(r)} | "
+                   f"{r['identical']}{why} |")
+    out += ["", "| stage | kill points | killed mid-run | identical |", "|---|---|---|---|"]
+    for st in dict.fromkeys(r["stage"] for r in rows):
+        rs = [r for r in rows if r["stage"] == st]
+        out.append(f"| {st} | {len(rs)} | {sum(r['killed'] for r in rs)} | {sum(r['identical'] for r in rs)} of "
+                   f"{len(rs)} |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--child", nargs=2, metavar=("STAGE", "CONFIG"), help=argparse.SUPPRESS)
     ap.add_argument("--resume", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--stages", default="fit,scr", help="comma-separated: fit, scr (default both)")
+    ap.add_argument("--stages", default="fit,scr,render,pipeline",
+                    help="comma-separated: fit, scr, render, pipeline (default all)")
     ap.add_argument("--kills", type=int, default=3, help="kill points per stage")
     ap.add_argument("--window", type=float, default=4.0, help="kill within this many s after the first checkpoint")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill delays")
@@ -177,9 +531,9 @@ def main(argv=None) -> int:
     if args.child:
         return _child(args.child[0], args.child[1], args.resume)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    bad = sorted(set(stages) - {"fit", "scr"})
+    bad = sorted(set(stages) - set(STAGE_NAMES))
     if bad or not stages:
-        ap.error(f"--stages: unknown stage(s) {bad}; choose from fit, scr")
+        ap.error(f"--stages: unknown stage(s) {bad}; choose from {', '.join(STAGE_NAMES)}")
     if args.kills < 1 or args.window < 0:
         ap.error("--kills must be >= 1 and --window >= 0")
     root = Path(args.out)
@@ -189,21 +543,31 @@ def main(argv=None) -> int:
 
         make_demo_scene(scene, width=40, height=30, n_train=16, n_test=3, supersample=1)
     rng = random.Random(args.seed)
-    rows = [r for s in stages for r in run_stage(s, scene, root, [rng.uniform(0.0, args.window) for _ in range(args.kills)])]
+    rows = []
+    for st in stages:
+        if st in ("fit", "scr"):
+            rows += run_stage(st, scene, root, [rng.uniform(0.0, args.window) for _ in range(args.kills)])
+        elif st == "render":
+            rows += run_render(scene, root, [rng.uniform(0.0, 0.9) for _ in range(args.kills)])
+        else:  # half between stages (right after a marker), half at a random time
+            pts = [f"after:{rng.choice(PIPE_ORDER)}" if i % 2 == 0 else rng.uniform(0.0, 1.0)
+                   for i in range(args.kills)]
+            pscene = root / "pipeline_scene"
+            if not (pscene / "scene.json").is_file():
+                from fastunc.demo_scene import make_demo_scene
+
+                make_demo_scene(pscene, width=64, height=48, n_train=12, n_test=3, supersample=1)
+            rows += run_pipeline_kills(pscene, root, pts, PIPE_SCRIPT)
     from fastunc.bench import machine_info
 
     report = {"machine": machine_info(), "seed": args.seed, "window_s": args.window, "scene": str(scene),
-              "fit_config": FIT_TINY, "scr_config": SCR_TINY, "rows": rows,
+              "fit_config": FIT_TINY, "scr_config": SCR_TINY, "render_config": RENDER_TINY,
+              "pipeline_config": PIPE_SCRIPT, "stages": stages, "kills": args.kills, "rows": rows,
               "all_identical": all(r["identical"] and not r["temp_files_left"] for r in rows)}
     path = Path(args.json or root / "crash_resume.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2) + "\n")
-    print("| stage | kill after 1st ckpt (s) | killed | checkpoint step at kill | final step | tensors | "
-          "bit-identical |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['stage']} | {r['delay_s']} | {r['killed']} | {r['checkpoint_step_at_kill']} | {r['final_step']} | "
-              f"{r['tensors']} | {r['identical']} |")
+    print(table(rows))
     print(f"-> {path}")
     return 0 if report["all_identical"] else 1
 

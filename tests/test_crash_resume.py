@@ -42,3 +42,59 @@ def test_killed_after_the_first_checkpoint_and_resumed_is_bit_identical(scene, t
     torch.save(ck, tmp_path / "ulp" / "checkpoint.pt")
     diff = cr.compare(tmp_path / stage / "straight", tmp_path / "ulp", stage)
     assert not diff["identical"] and 0 < diff["max_abs_diff"] < 1e-6
+
+
+@pytest.mark.slow
+def test_render_killed_after_its_first_view_and_rerun_writes_the_same_views(scene, tmp_path):
+    # killed the moment its first view's colour PNG appears (of 24): the re-run renders the rest
+    [row] = cr.run_render(scene, tmp_path, [0.0])
+    assert row["killed"] and 0 < row["views_at_kill"] < row["views"] == cr.RENDER_TINY["candidates"]
+    assert row["identical"], row
+    assert row["temp_files_left"] == [] and row["files_compared"] == 4 * row["views"]
+    # the comparison can fail: one uncertainty value moved by one ulp, or a summary statistic changed
+    import json
+    import shutil
+
+    import numpy as np
+
+    straight = tmp_path / "render" / "straight"
+    bad = tmp_path / "bad"
+    shutil.copytree(straight, bad)
+    npz = bad / "frames" / "frame-000003.unc.npz"
+    with np.load(npz) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    k = sorted(arrays)[0]
+    arrays[k].flat[0] = np.nextafter(arrays[k].flat[0], np.float32(np.inf))
+    np.savez(npz, **arrays)
+    diff = cr.compare_render(straight, bad)
+    assert not diff["identical"] and diff["differences"] == ["frames/frame-000003.unc.npz: arrays differ"]
+    shutil.copy(straight / "frames" / "frame-000003.unc.npz", npz)
+    s = json.loads((bad / "summary.json").read_text())
+    s["views"][5]["depth_var_mean"] += 1e-9
+    (bad / "summary.json").write_text(json.dumps(s))
+    diff = cr.compare_render(straight, bad)
+    assert not diff["identical"] and diff["differences"][0].startswith("summary.json.views[5].depth_var_mean")
+
+
+@pytest.mark.slow
+def test_pipeline_killed_between_stages_and_rerun_skips_exactly_the_finished_ones(scene, tmp_path):
+    # killed as soon as the render stage's marker appears: fit, candidates and render are complete (scr may
+    # have written its started marker in the 20 ms before the kill: then it resumes)
+    [row] = cr.run_pipeline_kills(scene, tmp_path, ["after:render"])
+    assert row["killed"] and row["complete_at_kill"] == ["fit", "candidates", "render"]
+    scr = "resumed" if row["started_at_kill"] == ["scr"] else "ran"
+    assert row["started_at_kill"] in ([], ["scr"])
+    assert row["rerun"] == {"fit": "skipped", "candidates": "skipped", "render": "skipped", "scr": scr,
+                            "select": "ran", "finetune": "ran", "control": "ran", "localize": "ran"}
+    assert row["rerun_finished"] == row["skipped_unfinished"] == row["markers_missing_after"] == []
+    assert row["identical"], row
+    assert row["temp_files_left"] == [] and row["json_files"] >= 5
+    # the comparison can fail: a report field of the resumed run changed
+    import json
+
+    resumed = tmp_path / "pipeline" / "kill0"
+    r = json.loads((resumed / "report.json").read_text())
+    r["fit"]["psnr"] += 1e-9
+    (resumed / "report.json").write_text(json.dumps(r))
+    diff = cr.compare_pipeline(tmp_path / "pipeline" / "straight", resumed)
+    assert not diff["identical"] and diff["differences"][0].startswith("report.json.fit.psnr")
