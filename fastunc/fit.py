@@ -65,7 +65,8 @@ import torch
 
 from .config import from_dict
 from .determinism import deterministic, resolve_deterministic
-from .io import atomic_torch_save, atomic_write_json, atomic_write_png, make_dirs, read_json, read_torch
+from .io import (atomic_torch_save, atomic_write_json, atomic_write_png, make_dirs, read_json, read_torch,
+                 remove_stale_temps)
 from .kernels import OccupancyGrid
 from .kernels.runtime import check_backend, init_taichi
 from .poses import write_poses
@@ -703,6 +704,8 @@ def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextli
     if resume:
         if not ck_path.is_file():
             raise FileNotFoundError(f"{out}: --resume given but there is no {CHECKPOINT}")
+        for p in remove_stale_temps(out):  # a write the kill interrupted (the checkpoint it replaced is intact)
+            log.info("removed %s, left by an interrupted write", p.name)
         model, grid, saved_cfg, ck = load_run(out)
         if saved_cfg.iters != cfg.iters:
             log.info("resuming with iters=%d (was %d)", cfg.iters, saved_cfg.iters)

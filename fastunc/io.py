@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["OutputError", "describe_os_error", "make_dirs", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
+__all__ = ["OutputError", "describe_os_error", "make_dirs", "remove_stale_temps", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
            "atomic_save_npz", "atomic_write_png", "read_json", "read_torch"]
 
 
@@ -101,6 +101,18 @@ def make_dirs(path) -> Path:
     except OSError as e:
         raise OutputError(path, e) from e
     return path
+
+
+def remove_stale_temps(folder) -> list[Path]:
+    """Remove the temporary files an interrupted :func:`atomic_write_bytes` left in ``folder`` (a SIGKILL
+    mid-write cannot clean up): ``.NAME.XXXXXXXX.tmp`` beside each ``NAME``. Call it when a stage resumes into
+    its own folder, before it writes; returns what was removed."""
+    removed = []
+    for p in Path(folder).glob(".*.tmp"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:

@@ -35,7 +35,7 @@ import torch
 
 from .clock import now
 from .evidential import evidential_loss, l1_loss
-from .io import atomic_write_json
+from .io import atomic_write_json, remove_stale_temps
 from .progress import progress_bar
 from .scene import load_spaced, scene_bounds
 from .scr_data import BatchOrder, SCRDataset, ViewTargets, extra_source, frame_targets, load_frames, load_render_views
@@ -314,6 +314,8 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
     if cfg.resume:
         if not ckpt_file.exists():
             raise FileNotFoundError(f"--resume: no checkpoint in {run}")
+        for p in remove_stale_temps(run):  # a write the kill interrupted (the checkpoint it replaced is intact)
+            log.info("removed %s, left by an interrupted write", p.name)
         _, resume_ckpt = load_checkpoint(ckpt_file)
     init_net, init_ckpt = (None, None)
     if cfg.init and resume_ckpt is None:

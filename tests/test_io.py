@@ -38,3 +38,16 @@ def test_readers_name_the_file(tmp_path):
         read_torch(tmp_path / "bad.pt")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         read_torch(tmp_path / "missing.pt")
+
+
+def test_remove_stale_temps_removes_only_interrupted_writes(tmp_path):
+    from fastunc.io import atomic_write_text, remove_stale_temps
+
+    atomic_write_text(tmp_path / "checkpoint.pt", "kept")
+    stale = tmp_path / ".checkpoint.pt.k3j4h5.tmp"  # what a SIGKILL during atomic_write_bytes leaves
+    stale.write_bytes(b"partial")
+    (tmp_path / "notes.tmp").write_text("a user's file, not ours")
+    (tmp_path / ".hidden").write_text("not a temp")
+    assert remove_stale_temps(tmp_path) == [stale]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".hidden", "checkpoint.pt", "notes.tmp"]
+    assert remove_stale_temps(tmp_path / "missing") == []

@@ -575,8 +575,11 @@ def test_interrupted_run_resumes_to_the_same_weights(demo, tmp_path, monkeypatch
     cut = replace(cfg, out=str(tmp_path / "cut"))
     _train_killed_at_first_checkpoint(cut, monkeypatch)
     assert load_checkpoint(tmp_path / "cut")[1]["step"] == 4
+    stale = tmp_path / "cut" / ".checkpoint.pt.x1y2z3.tmp"  # a kill during the next checkpoint's write leaves this
+    stale.write_bytes(b"partial")
     run_train(replace(cut, resume=True))
     _assert_same_weights(tmp_path / "full", tmp_path / "cut")
+    assert not stale.exists()
 
 
 def test_eval_frames_reads_only_the_evenly_spaced_frames(demo, monkeypatch):
