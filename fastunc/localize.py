@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_json, atomic_write_text
+from .metrics import auroc
 from .localizer import (CALIB_SOURCES, ESTIMATE_BOUNDS, THRESHOLDS, LocalizeConfig, Localizer, calibration_subset,
                         read_intrinsics, summarize_errors)
 from .plots import plot_cdf, plot_reliability, plot_trajectory
@@ -238,9 +239,9 @@ def _write_outputs(out: Path, cfg: LocalizeConfig, loc: Localizer, recs: list[di
                 sub = calibration_subset(loc.calibration_records, src)
                 if sum(r["ok"] for r in sub) >= 2:
                     cl = fit_calibration(sub, loc.calibration.lever, bounds=loc.calibration.bounds, quiet=True)
+                    conf = np.array([cl.confidence(r) for r in gt])
                     unc["bounds_by_source"][src] = {**bound_coverage(gt, cl), "n_calibration": len(sub),
-                                                    "auroc": uncertainty_report(
-                                                        [{**r, "confidence": cl.confidence(r)} for r in gt], cl, sub)["auroc"]}
+                                                    "auroc": auroc(1.0 - conf, ~successes(gt))}
     cal = loc.calibration
     report = {"config": asdict(cfg), "solver": cfg.solver, "checkpoint_step": int(loc.ckpt["step"]),
               "loss": loc.ckpt["train_config"]["loss"], "summary": summary, "uncertainty": unc,

@@ -465,7 +465,7 @@ class Localizer:
                  self.calibration.n_failures, *(self.calibration.scales[k] for k in ("t68", "t95", "r68", "r95")))
 
     def _calibration_records(self) -> list[dict]:
-        frames, _ = calibration_queries(self.net_dir, self.ckpt, self.cfg.calib_max)
+        frames = calibration_queries(self.net_dir, self.ckpt, self.cfg.calib_max)
         self.calibration = uncalibrated()  # the records' raw measures do not depend on it
         recs = []
         rgbd = self.cfg.solver == "kabsch"
@@ -502,8 +502,8 @@ def calibration_subset(records: list[dict], sources: str) -> list[dict]:
 _CAL_KEYS = ("name", "ok", "t_err_m", "r_err_deg", *MEASURES)
 
 
-def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> tuple[list, dict]:
-    """Posed images the net did not train on and that are no test query: ``([(source, Frame)], sources)``.
+def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> list:
+    """Posed images the net did not train on and that are no test query: ``[(source, Frame)]``.
 
     * ``real``: frames of the training split that the few-view setting (``every``) left out, at the
       net's downscale (at most ``max_per_source``, evenly spaced);
@@ -512,7 +512,7 @@ def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> tuple
       not pick (at most ``max_per_source``).
     """
     tc = ckpt["train_config"]
-    out, sources = [], {}
+    out = []
     try:
         names = split_names(tc["scene"], tc["split"])
         used = set(names[::int(tc["every"])])
@@ -521,7 +521,6 @@ def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> tuple
             held = [held[i] for i in evenly_spaced(len(held), max_per_source)]
             frames = load_scene(tc["scene"], downscale=int(tc["downscale"]), names=held).frames
             out += [("real", f) for f in frames]
-            sources["real"] = [f.name for f in frames]
     except (FileNotFoundError, ValueError) as e:
         log.warning("pose calibration: no held-out training frames (%s)", e)
     render = net_dir.parent / "render"
@@ -539,11 +538,10 @@ def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> tuple
                 views = [views[i] for i in evenly_spaced(len(views), max_per_source)]
                 frames = load_scene(render, names=views).frames
                 out += [("rendered", f) for f in frames]
-                sources["rendered"] = [f.name for f in frames]
     if not out:
         log.warning("pose calibration: no calibration queries (every = 1 and no unselected rendered views): "
                     "confidence and bounds are uncalibrated")
-    return out, sources
+    return out
 
 
 def localize_frames(net, ckpt: dict, frames, cfg: LocalizeConfig, *, progress: bool = True) -> list[dict]:

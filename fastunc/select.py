@@ -77,7 +77,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from .io import atomic_write_json, atomic_write_png, atomic_write_text, read_json
 from .scene import load_scene

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from fastunc.bench import in_fresh_process, machine_info
+from fastunc.io import atomic_write_json
 
 
 def _run(name, deterministic, args):
@@ -119,8 +120,7 @@ def main(argv=None):
     if args.paired_only:
         report = {"machine": machine_info(), "iters": args.iters, "warmup": args.warmup, "scene": args.scene or "demo",
                   "paired_steps": paired, "command": "python scripts/bench_determinism.py " + " ".join(argv or sys.argv[1:])}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write_json(args.json, report)
         print(json.dumps(paired, indent=2))
         return 0
     plan = []
@@ -150,9 +150,8 @@ def main(argv=None):
     report = {"machine": machine_info(), "iters": args.iters, "scene": args.scene or "demo", "rows": rows,
               "modes": modes, "paired_steps": paired, "deterministic_cost_ratio": cost,
               "command": "python scripts/bench_determinism.py " + " ".join(argv or sys.argv[1:])}
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-    print(f"| mode | runs | s/step | PSNR spread (dB) | depth MAE spread (cm) | max rel. diff table / MLP | bit-identical |")
+    atomic_write_json(args.json, report)
+    print("| mode | runs | s/step | PSNR spread (dB) | depth MAE spread (cm) | max rel. diff table / MLP | bit-identical |")
     print("|---|---|---|---|---|---|---|")
     for m, v in modes.items():
         d = v["max_rel_param_diff"]
