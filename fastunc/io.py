@@ -86,8 +86,9 @@ def describe_os_error(e: OSError, path=None) -> str:
             cause = f"{block} is a file, not a folder"
         elif path.exists() and not path.is_dir() and e.errno == errno.EEXIST:
             cause = f"{path} is a file, not a folder"
-    elif e.errno == errno.ENOENT:
-        cause = f"its folder {path.parent} is gone"
+    elif e.errno == errno.ENOENT:  # a vanished folder, or one that exists but takes no new files (procfs, a mount)
+        cause = f"its folder {path.parent} is gone" if not path.parent.is_dir() else \
+            f"its folder {path.parent} takes no new files ({cause})"
     elif e.errno in (errno.EACCES, errno.EPERM):
         cause = f"permission denied ({cause})" if "permission" not in cause else cause
     return f"cannot write {path}: {cause}; {_ADVICE.get(e.errno, 'fix the cause')}, {advice_tail}"

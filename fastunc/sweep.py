@@ -47,6 +47,7 @@ import logging
 import os
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -85,6 +86,16 @@ def _bind_pool(grants, log_level: int, log_format: str | None) -> None:
     _POOL_GRANTS = grants
     if log_format is not None:
         logging.basicConfig(level=log_level, format=log_format)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="exit-with-parent").start()
+
+
+def _exit_with_parent(parent: int, every_s: float = 1.0) -> None:
+    """A pool worker's watchdog: end the worker once its parent is gone (a ``fastunc pipeline`` or ``sweep``
+    killed by SIGTERM/SIGKILL leaves its workers running, re-parented, training into the run folder).  What
+    the worker had checkpointed stays; ``--resume``/a re-run continues from it."""
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
 
 
 def _execute(fn: Callable, args: tuple, inputs: dict, cpus: int, in_worker: bool, slot: int | None = None) -> dict:

@@ -170,6 +170,11 @@ def test_output_error_names_the_path_survives_pickling_and_cleans_up(tmp_path, m
     monkeypatch.setattr(fastunc.io.os, "replace", vanish)
     with pytest.raises(OutputError, match=r"cannot write .*a\.txt: its folder .*d is gone"):
         atomic_write_text(tmp_path / "d" / "a.txt", "hello")
+    # ENOENT in a folder that is there but creates nothing (procfs, some mounts): not called gone
+    from fastunc.io import describe_os_error
+
+    msg = describe_os_error(OSError(errno.ENOENT, "No such file or directory", str(tmp_path / "x.ply")))
+    assert "takes no new files (no such file or directory)" in msg and "gone" not in msg
 
 
 def test_an_os_error_outside_fastunc_io_is_one_line_too(tmp_path, capsys, monkeypatch):

@@ -373,6 +373,51 @@ def test_local_engine_children_log_as_the_parent_does(capfd):
         root.setLevel(level)
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/status").is_file() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
+
+
+def test_local_engine_workers_end_when_the_parent_is_killed(tmp_path):
+    """A pipeline killed with SIGKILL must not leave its stage worker training on (re-parented): the
+    worker's watchdog ends it within seconds."""
+    import subprocess
+    import sys
+
+    pid_file = tmp_path / "worker.pid"
+    code = ("import functools, sys; sys.path.insert(0, sys.argv[1]); from test_sweep import _unit_sleep; "
+            "from fastunc.sweep import run_units; from fastunc.units import Unit; "
+            "run_units([Unit('w', functools.partial(_unit_sleep, sys.argv[2]))], engine='local', cpus=1)")
+    parent = subprocess.Popen([sys.executable, "-c", code, str(Path(__file__).parent), str(pid_file)])
+    try:
+        for _ in range(600):
+            if pid_file.is_file() and pid_file.read_text():
+                break
+            time.sleep(0.1)
+        worker = int(pid_file.read_text())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait()
+        for _ in range(100):
+            if not _alive(worker):
+                break
+            time.sleep(0.1)
+        assert not _alive(worker), "the worker outlived its killed parent"
+    finally:
+        parent.kill()
+        if pid_file.is_file() and pid_file.read_text() and _alive(int(pid_file.read_text())):
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
+
+
+def _unit_sleep(path, inputs):
+    """A unit that says where it runs, then outlives any test (unless its watchdog ends it)."""
+    Path(path).write_text(str(os.getpid()))
+    time.sleep(120)
+
+
 def _tables(out: Path) -> tuple[dict, str]:
     """tables.json's rows and info without the wall times, and the tables rendered from them."""
     res = json.loads((out / "tables.json").read_text())
