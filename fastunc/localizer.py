@@ -45,7 +45,7 @@ from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ra
 from .poses import pose_distances, read_matrix
 from .progress import progress_bar
 from .scene import evenly_spaced, load_scene, load_spaced, read_depth, read_rgb, scene_poses, split_names
-from .scr_data import STRIDE, extra_source
+from .scr_data import STRIDE, extra_source, heldout_frames
 from .scr_predict import load_checkpoint, predict_frame
 from .threads import torch_threads
 
@@ -514,13 +514,8 @@ def calibration_queries(net_dir: Path, ckpt: dict, max_per_source: int) -> list:
     tc = ckpt["train_config"]
     out = []
     try:
-        names = split_names(tc["scene"], tc["split"])
-        used = set(names[::int(tc["every"])])
-        held = [n for n in names if n not in used]
-        if held:
-            held = [held[i] for i in evenly_spaced(len(held), max_per_source)]
-            frames = load_scene(tc["scene"], downscale=int(tc["downscale"]), names=held).frames
-            out += [("real", f) for f in frames]
+        frames = heldout_frames(tc["scene"], tc["split"], int(tc["every"]), max_per_source, int(tc["downscale"]))
+        out += [("real", f) for f in frames]
     except (FileNotFoundError, ValueError) as e:
         log.warning("pose calibration: no held-out training frames (%s)", e)
     render = net_dir.parent / "render"

@@ -82,7 +82,7 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
     names = [n for n in NETS if cfg.control or n != "control"]
     loc = {name: read_json(run / "localize" / name / "report.json") for name in names}
     scr_m, ft_m = markers["scr"]["summary"], markers["finetune"]["summary"]
-    base_steps = " + ".join(str(n) for n in scr_m.get("cycles") or [scr_m["steps"]])  # older markers: no cycles
+    base_steps = " + ".join(str(n) for n in _cycle_steps(scr_m))
     data = {"real": f"{scr_m['n_real']} real frames ({base_steps} steps)",
             "control": f"the same real frames (+{(markers['control'].get('summary') or {}).get('steps')} steps)",
             "finetuned": f"real ∪ {len(sel['selected_frames'])} selected rendered views (+{ft_m['steps']} steps)"}
@@ -112,12 +112,48 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
         "figures": sorted(p.name for p in figs.glob("*.png")),
         "stages": stages,
         "comparison": comparison(results),
+        "training": {n: {"steps": (markers[NETS[n][0]].get("summary") or {}).get("steps"),
+                         "val_frames": (markers[NETS[n][0]].get("summary") or {}).get("val_frames"),
+                         "stop": (markers[NETS[n][0]].get("summary") or {}).get("stop")} for n in names},
         "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
         "this_invocation_seconds": seconds,
     }
     atomic_write_json(run / "report.json", report)
     atomic_write_text(run / "report.md", _report_md(report))
     return report
+
+
+def _cycle_steps(summary: dict) -> list[int]:
+    """Steps each LR cycle of a training ran (its stop record's; older markers: the cap's cycles, or the steps)."""
+    stop = summary.get("stop")
+    if stop and all(c.get("end") is not None for c in stop["cycles"]):
+        return [c["end"] - c["start"] for c in stop["cycles"]]
+    return summary.get("cycles") or [summary["steps"]]
+
+
+def training_lines(r: dict) -> list[str]:
+    """The report's "why each E-SCRNet training stopped" table (plateau or cap, steps of the cap, and the
+    validation error on the left-out training frames at each cycle's end)."""
+    rows = []
+    for row in r["results"]:
+        t = (r.get("training") or {}).get(row["net"]) or {}
+        stop = t.get("stop")
+        if not stop:
+            continue
+        cyc = stop["cycles"]
+        why = "; ".join(f"cycle {i + 1}: " + (f"plateau at step {c['plateau']}, annealed to {c['end']}"
+                                                 if c["reason"] == "plateau" else f"{c['reason']} ({c['end']})")
+                        for i, c in enumerate(cyc))
+        vals = " → ".join(f"{100 * c['val_end']:.1f}" for c in cyc if c.get("val_end") is not None) or "–"
+        rows.append(f"| {row['model']} | {stop['rule']} | {stop['stopped']} | {stop['steps']} of {stop['cap_steps']} | "
+                    f"{why} | {vals} |")
+    if not rows:
+        return []
+    n = next((t.get("val_frames") for t in (r.get("training") or {}).values() if t and t.get("val_frames")), 0)
+    return ["Why each training stopped (the rule looks only at the validation error: the median scene-coordinate "
+            f"error, cm, on {n} training-split frames the few-view setting leaves out; never at the test split):", "",
+            "| model | rule | stopped by | steps of the cap | cycles | validation at each cycle's end (cm) |",
+            "| --- | --- | --- | ---: | --- | --- |", *rows, ""]
 
 
 def learning_curve_figures(run: Path, figs: Path, arms: list[str]) -> list[Path]:
@@ -187,8 +223,8 @@ def _report_md(r: dict) -> str:
         "",
         result_table(r),
         "",
-        *(["The control row was finetuned from the same E-SCRNet with the same settings and steps on the real "
-           "frames alone: the gap between it and the last row is what the selected views bring; the gap "
+        *(["The control row was finetuned from the same E-SCRNet with the same settings, cap and stopping rule "
+           "(each arm's steps below) on the real frames alone: the gap between it and the last row is what the selected views bring; the gap "
            "between the first two rows is what the extra steps bring.", "", *_comparison_lines(r), ""]
           if any(x["net"] == "control" for x in r["results"]) else []),
         *(["How far to trust each net's poses (calibrated on held-out training frames and the rendered views "
@@ -196,6 +232,7 @@ def _report_md(r: dict) -> str:
            "`localize/NET/report.md` has every lever):", "", uncertainty_table(r), ""] if uncertainty_table(r) else []),
         "![error CDFs](figures/cdf.png)",
         "",
+        *training_lines(r),
         *(["Learning curves (test-split localization during training; the finetuning arms continue from "
            "the base net's last step):", "", "![median error](figures/learning_curve-median.png) "
            "![coordinate L1](figures/learning_curve-l1.png)"]

@@ -10,6 +10,7 @@ import argparse
 
 from .localizer import learning_curve_point
 from .scr_predict import PredictConfig, run_predict
+from .scr_schedule import RULES
 from .scr_train import SPARSE_FRAMES, SPARSE_RESTARTS, TrainConfig, run_train
 
 __all__ = ["register_cli"]
@@ -28,7 +29,7 @@ def _train_cmd(args: argparse.Namespace) -> int:
         view_color_tol=args.view_color_tol, view_color_frames=args.view_color_frames,
         eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
         aug_rotation_deg=args.aug_rotation_deg, aug_scale=args.aug_scale, aug_shift=args.aug_shift,
-        crop=args.crop,
+        crop=args.crop, stop=args.stop, val_frames=args.val_frames,
     )
     run_train(cfg, curve_point=learning_curve_point)
     return 0
@@ -65,6 +66,13 @@ def register_cli(subparsers) -> None:
     t.add_argument("--restarts", type=int, default=d.restarts,
                    help=f"how many warm-restart cycles of RESTART × steps follow the first (default: auto, 1, or "
                         f"{SPARSE_RESTARTS} with fewer than {SPARSE_FRAMES} real frames)")
+    t.add_argument("--stop", choices=RULES, default=d.stop,
+                   help="plateau (default): each LR cycle holds its peak LR until the error on the validation frames "
+                        "stops improving, then decays and ends, and restarts end when one gains nothing, within the cap "
+                        "that --steps, --restart and --restarts set; cap: the whole cap, cosine cycles")
+    t.add_argument("--val-frames", type=int, default=d.val_frames,
+                   help="validation frames for --stop plateau: training-split frames that --every leaves out "
+                        "(default %(default)s; 0: none, the cap runs)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

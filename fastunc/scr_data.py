@@ -28,10 +28,11 @@ from .evidential import kappa_from_variance
 from .geometry import backproject, color_agreement
 from .io import read_json
 from .poses import nearest_poses
-from .scene import downscale_frame, load_scene
+from .scene import downscale_frame, evenly_spaced, load_scene, split_names
 from .scr_net import SCRNet
 
-__all__ = ["STRIDE", "ViewTargets", "crop_hw", "frame_targets", "load_frames", "load_render_views", "nearest_frames",
+__all__ = ["STRIDE", "ViewTargets", "crop_hw", "frame_targets", "load_frames", "heldout_names", "heldout_frames",
+           "load_render_views", "nearest_frames",
            "extra_source", "SCRDataset", "BatchOrder"]
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,22 @@ def load_frames(scene: str | Path, split: str, every: int, downscale: int):
     if not path.exists():
         raise FileNotFoundError(f"scene not found: {path}")
     return load_scene(path, downscale=downscale, split=split, every=every).frames
+
+
+def heldout_names(scene: str | Path, split: str, every: int, n: int) -> list[str]:
+    """Names of ``n`` frames of ``split`` that the few-view setting (every ``every``-th frame, starting with
+    the first) leaves out, evenly spaced among them ([] with ``every = 1`` or ``n = 0``).  No training
+    ever sees them: the trainer's validation frames and, with the test split, never a query of it."""
+    names = split_names(scene, split)
+    used = set(names[::int(every)])
+    held = [x for x in names if x not in used]
+    return [held[i] for i in evenly_spaced(len(held), n)] if held and n > 0 else []
+
+
+def heldout_frames(scene: str | Path, split: str, every: int, n: int, downscale: int) -> list:
+    """The frames of :func:`heldout_names` (:class:`fastunc.scene.Frame`, at ``downscale``)."""
+    names = heldout_names(scene, split, every, n)
+    return load_scene(scene, downscale=downscale, names=names).frames if names else []
 
 
 def load_render_views(render_dir: str | Path, center: np.ndarray, cfg,

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,8 +37,10 @@ from .evidential import evidential_loss, l1_loss
 from .io import atomic_write_json, remove_stale_temps
 from .progress import progress_bar
 from .scene import load_spaced, scene_bounds
-from .scr_data import BatchOrder, SCRDataset, ViewTargets, extra_source, frame_targets, load_frames, load_render_views
+from .scr_data import (BatchOrder, SCRDataset, ViewTargets, extra_source, frame_targets, heldout_frames, load_frames,
+                       load_render_views)
 from .scr_net import NetConfig, SCRNet
+from .scr_schedule import PLATEAU_START, RULES, Cycle, Schedule
 from .scr_predict import CKPT_FORMAT, CKPT_VERSION, load_checkpoint, save_checkpoint
 from .threads import follow_grant, torch_threads
 
@@ -104,7 +105,16 @@ class TrainConfig:
     real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
     l1_warmup: float = 0.3  # evidential head: fraction of the steps trained with the L1 loss on γ first (the NIG
     # loss alone shrinks the gradients of far-off pixels: demo, 500 steps, median 141.7 cm without, 20.6 cm with)
-    eval_split: str = "test"  # learning curve: split scored every eval_every steps ("" = none)
+    stop: str = "plateau"  # "plateau": each LR cycle holds its peak LR until the validation error stops improving,
+    # then decays over val_anneal of its steps and ends, and restarts stop when one gains nothing, all within the
+    # cap that steps/restart/restarts set; "cap": the whole cap, cosine cycles (fastunc.scr_schedule).
+    # Validation: val_frames frames of the training split that ``every`` leaves out (a report under "cap")
+    val_frames: int = 16  # validation frames (evenly spaced among the left-out ones; 0 = none: the cap runs)
+    val_patience: int = 4  # observations (OBSERVATIONS a cycle) without a val_tol improvement that call the plateau
+    val_tol: float = 0.01  # relative improvement of the validation error that counts
+    val_anneal: float = 0.15  # "plateau": the LR decay's share of a cycle's steps (from the plateau, or the last ones)
+    eval_split: str = "test"  # learning curve: split scored every eval_every steps ("" = none); a report, never
+    # a training decision
     eval_every: int = 0  # steps between learning-curve points (0 = steps / 10)
     eval_frames: int = 20  # evenly spaced frames of eval_split per point
     compile: bool = False  # torch.compile the net (start-up ~25 s; no gain measured on a 2-core AVX2 host)
@@ -121,21 +131,23 @@ class TrainConfig:
             raise ValueError(f"loss: expected 'evidential' or 'l1', got {self.loss!r}")
         if self.view_geometry not in ("tsdf", "render"):
             raise ValueError(f"view_geometry: expected 'tsdf' or 'render', got {self.view_geometry!r}")
+        if self.stop not in RULES:
+            raise ValueError(f"stop: expected one of {RULES}, got {self.stop!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision: expected 'auto', 'fp32' or 'bf16', got {self.precision!r}")
         if self.view_color_tol < 0:
             raise ValueError(f"view_color_tol: must be >= 0, got {self.view_color_tol}")
-        for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames", "view_color_frames"):
+        for name in ("every", "steps", "ckpt_every", "log_every", "eval_frames", "view_color_frames", "val_patience"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.restarts is not None and int(self.restarts) < 0:
             raise ValueError(f"restarts: must be >= 0 or None (auto), got {self.restarts}")
-        for name in ("downscale", "eval_every", "threads", "batch_size"):
+        for name in ("downscale", "eval_every", "threads", "batch_size", "val_frames"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.restart < 0:
             raise ValueError(f"restart: must be >= 0 (0 = one cycle), got {self.restart}")
-        for name in ("real_fraction", "l1_warmup"):
+        for name in ("real_fraction", "l1_warmup", "val_tol", "val_anneal"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if self.aug_scale < 1.0:
@@ -171,9 +183,28 @@ def _eval_frames(cfg: TrainConfig) -> list:
         return []
 
 
-def read_curve(run: str | Path) -> list[dict]:
-    """The learning-curve points of a run folder (``RUN/curve.jsonl``), in step order ([] if none)."""
-    path = Path(run) / "curve.jsonl"
+def validation_error(net: SCRNet, views: list[ViewTargets]) -> float:
+    """The plateau rule's validation value (m, lower is better): the mean over ``views`` of each view's
+    median scene-coordinate error over its valid cells (net in eval mode, whole images, no augmentation)."""
+    ds = SCRDataset(views, None)
+    was_training = net.training
+    net.eval()
+    errs = []
+    with torch.no_grad():
+        for i in range(len(views)):
+            b = ds.sample([i], None)
+            raw = net(b["image_B3HW"]).float()
+            err = (raw[:, :3] - b["coords_B3hw"]).norm(dim=1)[b["mask_Bhw"]]
+            if err.numel():
+                errs.append(float(err.median()))
+    net.train(was_training)
+    return float(np.mean(errs)) if errs else float("nan")
+
+
+def read_curve(run: str | Path, name: str = "curve.jsonl") -> list[dict]:
+    """The learning-curve points of a run folder (``RUN/curve.jsonl``; ``name="validation.jsonl"``: the
+    plateau rule's observations), in step order ([] if none)."""
+    path = Path(run) / name
     if not path.is_file():
         return []
     pts = {}
@@ -212,14 +243,6 @@ def cycles(cfg: TrainConfig) -> list[int]:
         raise ValueError("cycles: restarts is auto (None); resolve it first (resolve_restarts)")
     second = int(round(cfg.restart * cfg.steps))
     return [int(cfg.steps)] + ([second] * int(cfg.restarts) if second > 0 else [])
-
-
-def _lr_factor(progress: float) -> float:
-    """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
-    if progress < 0.05:
-        return 0.1 + 0.9 * progress / 0.05
-    p = min(1.0, (progress - 0.05) / 0.95)
-    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
 def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
@@ -348,6 +371,13 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
         root, names = extra_source(d)
         views += load_render_views(root, center, cfg, hw=frames[0].hw, names=names, tsdf=tsdf, real=frames)
     eval_frames = _eval_frames(cfg) if curve_point is not None else []
+    val_views = []  # the plateau rule's validation frames: left out of every batch by ``every``
+    if cfg.val_frames > 0:
+        val_views = [frame_targets(f, center) for f in
+                     heldout_frames(cfg.scene, cfg.split, cfg.every, cfg.val_frames, cfg.downscale)]
+        if not val_views:
+            log.info("validation: no training-split frames left out by every=%d%s", cfg.every,
+                     ": the schedule runs to its cap" if cfg.stop == "plateau" else "")
     t_data = time.perf_counter() - t0
     log.info("data: %d views (%d real) of %s in %.1f s; centre %s", len(views), len(frames), cfg.scene,
              t_data, np.round(center, 3).tolist())
@@ -370,20 +400,31 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     lengths = cycles(cfg)
-    total = sum(lengths)
+    total = sum(lengths)  # the cap
+    sched = Schedule(lengths, rule=cfg.stop, patience=cfg.val_patience, tol=cfg.val_tol, anneal=cfg.val_anneal,
+                     first_start=max(PLATEAU_START, cfg.l1_warmup + 0.1) if cfg.l1_warmup > 0 else PLATEAU_START,
+                     validated=bool(val_views))
     step, elapsed0 = 0, 0.0
-    cycle, cycle_start = 0, 0  # the LR cycle running and the step it started at
     if resume_ckpt is not None:
         net.load_state_dict(resume_ckpt["state_dict"])
         opt.load_state_dict(resume_ckpt["optimizer"])
         rng.bit_generator.state = resume_ckpt["rng_state"]
         step, elapsed0 = int(resume_ckpt["step"]), float(resume_ckpt.get("train_seconds", 0.0))
-        cycle, cycle_start = int(resume_ckpt.get("cycle", 0)), int(resume_ckpt.get("cycle_start", 0))
-        if cycle >= len(lengths):
-            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart}, "
-                             f"restarts={cfg.restarts} "
-                             f"gives {len(lengths)} cycle(s)")
-        log.info("resume: %s at step %d (cycle %d/%d)", ckpt_file, step, cycle + 1, len(lengths))
+        if "schedule" in resume_ckpt:
+            sched.load_state_dict(resume_ckpt["schedule"])
+        else:  # a checkpoint from before the plateau rule: the cycle it was in, the earlier ones run in full
+            cycle, start = int(resume_ckpt.get("cycle", 0)), int(resume_ckpt.get("cycle_start", 0))
+            if cycle >= len(lengths):
+                raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart}, "
+                                 f"restarts={cfg.restarts} gives {len(lengths)} cycle(s)")
+            sched.done = [Cycle(start=sum(lengths[:i]), steps=lengths[i], end=sum(lengths[:i + 1]), reason="steps")
+                          for i in range(cycle)]
+            sched.cycle = Cycle(start=start, steps=lengths[cycle])
+        if sched.current_index >= len(lengths):
+            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {sched.current_index + 1}, but restart={cfg.restart}, "
+                             f"restarts={cfg.restarts} gives {len(lengths)} cycle(s)")
+        sched.resume(step)  # a finished run: the steps a raised cap (or the budget) left
+        log.info("resume: %s at step %d (cycle %d/%d)", ckpt_file, step, sched.index + 1, len(lengths))
 
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run / "config.json", asdict(cfg))
@@ -396,8 +437,9 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
             "train_config": asdict(cfg), "center": center.tolist(), "step": step,
             "train_seconds": elapsed0 + now() - t_start - eval_s, "final": final,
             "state_dict": net.state_dict(), "optimizer": opt.state_dict(), "rng_state": rng.bit_generator.state,
-            "n_views": len(views), "n_real": len(frames), "precision": precision, "cycle": cycle,
-            "cycle_start": cycle_start,
+            "n_views": len(views), "n_real": len(frames), "precision": precision,
+            "cycle": sched.current_index, "cycle_start": sched.current.start,  # 0-based: the running (or last) one
+            "schedule": sched.state_dict(), "stop": sched.summary(), "val_frames": [v.name for v in val_views],
             "batch_queues": [q.tolist() for q in batches.queues],  # a resumed run draws the same batches
         })
 
@@ -406,7 +448,22 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
     if resume_ckpt is not None and len(resume_ckpt.get("batch_queues", [])) == len(batches.queues):
         batches.queues = [np.asarray(q, np.int64) for q in resume_ckpt["batch_queues"]]
     eval_every = cfg.eval_every or max(1, total // 10)
-    eval_s = 0.0  # wall time of learning-curve points (not counted in the training time budget)
+    eval_s = 0.0  # wall time of learning-curve points and validation (not counted in the training time budget)
+    last_val: tuple[int, float] | None = None
+
+    def validate() -> float:
+        """The validation value at ``step`` (once per step), logged to RUN/validation.jsonl."""
+        nonlocal eval_s, last_val
+        if last_val is not None and last_val[0] == step:
+            return last_val[1]
+        t = now()
+        value = validation_error(net, val_views)
+        last_val = (step, value)
+        with open(run / "validation.jsonl", "a") as fh:
+            fh.write(json.dumps({"step": step, "cycle": sched.index + 1, "val_median_m": value,
+                                 "lr": opt.param_groups[0]["lr"]}) + "\n")
+        eval_s += now() - t
+        return value
 
     def add_curve_point() -> None:
         nonlocal eval_s
@@ -423,38 +480,39 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
     bar = progress_bar(total=total, initial=step, desc=f"scr train ({cfg.loss})", unit="step")
 
     def cycle_progress(elapsed: float) -> float:
-        """How far the running cycle is, 0..1: by its steps, or by its share of the time budget (each
-        cycle's window of the budget is proportional to its steps)."""
-        p = (step - cycle_start) / lengths[cycle]
+        """How far the running cycle is, 0..1: by its steps (:meth:`Schedule.progress`), or by its share of
+        the time budget (each cycle's window of the budget is proportional to its cap steps)."""
+        p = sched.progress(step)
         if budget > 0:
-            t0 = budget * sum(lengths[:cycle]) / total
-            p = max(p, (elapsed - t0) / (budget * lengths[cycle] / total))
+            c = sched.index
+            t0 = budget * sum(lengths[:c]) / total
+            p = max(p, (elapsed - t0) / (budget * lengths[c] / total))
         return p
 
     try:
         if eval_frames and step == 0:
             add_curve_point()
-        while True:
+        while sched.cycle is not None:  # (None: a resumed run that had finished)
             elapsed = elapsed0 + now() - t_start - eval_s
             if budget > 0 and elapsed >= budget:
-                if step < total:
-                    log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
+                log.info("time budget of %.1f min reached at step %d", cfg.minutes, step)
+                sched.stop_budget(step, validate() if sched.validated else None)
                 break
             progress = cycle_progress(elapsed)
             if progress >= 1.0:
-                if cycle + 1 == len(lengths):
+                if not sched.end_cycle(step, validate() if sched.validated else None):
+                    log.info("stop at step %d: %s", step, sched.stopped)
                     break
-                cycle, cycle_start = cycle + 1, step  # the warm restart: a fresh Adam and LR schedule
-                opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-                log.info("restart at step %d: LR cycle %d/%d of %d steps", step, cycle + 1, len(lengths),
-                         lengths[cycle])
+                opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # the warm restart:
+                log.info("restart at step %d: LR cycle %d/%d of (at most) %d steps", step, sched.index + 1,
+                         len(lengths), lengths[sched.index])  # a fresh Adam and LR schedule
                 progress = cycle_progress(elapsed)
             follow_grant()  # under the pipeline's local engine: take cores other stages freed
             for g in opt.param_groups:
-                g["lr"] = cfg.lr * _lr_factor(progress)
+                g["lr"] = cfg.lr * sched.factor(progress)
             idx = batches.next(rng)
             loss, med = _loss_and_error(fwd, ds.sample(idx, rng), cfg.lam, evidential=net.evidential,
-                                        l1=cycle == 0 and progress < cfg.l1_warmup, bf16=precision == "bf16")
+                                        l1=sched.index == 0 and progress < cfg.l1_warmup, bf16=precision == "bf16")
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}")
             opt.zero_grad(set_to_none=True)
@@ -467,22 +525,25 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
                 hist.write(json.dumps({"step": step, "loss": loss.item(), "median_coord_err_m": med,
                                        "lr": opt.param_groups[0]["lr"], "seconds": round(elapsed, 2)}) + "\n")
                 hist.flush()
+            if sched.due(step) and sched.observe(step, validate()):
+                log.info("plateau at step %d (validation %.4f m): cycle %d anneals over %d steps", step,
+                         last_val[1], sched.index + 1, sched.cycle.anneal_steps)
             if eval_frames and (step % eval_every == 0 or step == total):
                 add_curve_point()
             if step % cfg.ckpt_every == 0:
                 save(final=False)
-        if eval_frames and step % eval_every != 0 and step < total:
-            add_curve_point()  # stopped by the time budget: the curve ends where the net does
+        if eval_frames and step % eval_every != 0 and step != total:
+            add_curve_point()  # stopped early (plateau, budget): the curve ends where the net does
     finally:
         bar.close()
         hist.close()
-    save(final=step >= total)
+    save(final=sched.stopped != "budget")
     if eval_frames:
         plot_curves({cfg.out: read_curve(run)}, run / "curve", f"E-SCRNet learning curve ({cfg.eval_split} split, "
                     f"{len(eval_frames)} frames)")
     t_train = now() - t_start - eval_s
-    log.info("train: %d steps in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, t_train,
-             t_train / max(1, step), t_data, ckpt_file)
+    log.info("train: %d steps (cap %d; %s) in %.1f s (%.3f s/step); data %.1f s; checkpoint %s", step, total,
+             sched.stopped, t_train, t_train / max(1, step), t_data, ckpt_file)
     return run
 
 

@@ -207,7 +207,10 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0, "restart": 0.0,  # from a trained net: one cycle
+    # from a trained net: one cycle, and its whole cosine cap whatever [scr]'s stopping rule: on the demo (3 seeds,
+    # one base) plateau-stopped arms ran 455-630 of 700 steps and lost ~5 points in both arms (control 67.5 vs
+    # 73.3 %, views 75.8 vs 80.8 %) with a noisier comparison (+8.3 ± 13.3 vs +7.5 ± 2.0): docs/RESULTS.md
+    ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0, "restart": 0.0, "stop": "cap",
             **_fields(TrainConfig, cfg.finetune, "[finetune]", _FORBIDDEN["finetune"])}
     sel_file = run / "select" / "selection.json"
     finetune = TrainConfig(**{**scr_d, **ft_d}, scene=cfg.scene, out=str(run / "finetune"), **common,
@@ -312,7 +315,8 @@ def _train(tc) -> dict:
     _, ck = load_checkpoint(tc.out)
     ran = dataclasses.replace(tc, restarts=ck["train_config"].get("restarts", 1))  # as resolved (older runs: 1)
     return {"steps": int(ck["step"]), "cycles": cycles(ran), "train_seconds": float(ck["train_seconds"]),
-            "n_views": int(ck["n_views"]), "n_real": int(ck["n_real"]), "resumed": tc.resume}
+            "n_views": int(ck["n_views"]), "n_real": int(ck["n_real"]), "resumed": tc.resume,
+            "stop": ck.get("stop"), "val_frames": len(ck.get("val_frames") or [])}  # why it stopped (scr_schedule)
 
 
 def _stage_train(tc, run: Path) -> dict:  # scr and finetune

@@ -221,6 +221,8 @@ def main(argv=None) -> int:
                          "--seeds 3 --seed-from 2, then a plain --seeds 3 to gather; default 0)")
     ap.add_argument("--steps", type=int, default=1000, help="finetuning steps of each arm (default 1000)")
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of each arm (default 5e-4)")
+    ap.add_argument("--stop", choices=("plateau", "cap"), default="",
+                    help="each arm's stopping rule (fastunc.scr_schedule; default: the base's); --steps is its cap")
     ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
     ap.add_argument("--view-geometry", choices=("tsdf", "render"), default="",
                     help="scene coordinates of the views arm's rendered views (default: the base's setting, tsdf)")
@@ -264,6 +266,8 @@ def main(argv=None) -> int:
     base_tc = dict(ckpt["train_config"])
     if args.scene:
         base_tc["scene"] = args.scene
+    if args.stop:
+        base_tc["stop"] = args.stop
     if base_tc.get("extra"):
         ap.error(f"--base {args.base}: trained with extra views {base_tc['extra']}; the base must be real-only")
 
@@ -279,7 +283,7 @@ def main(argv=None) -> int:
     results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
                         "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
                         "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
-                        "steps": args.steps, "lr": args.lr, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
+                        "steps": args.steps, "lr": args.lr, "stop": views_tc.stop, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
                         "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves, frames = {}, {arm: [] for arm in ARMS}
@@ -297,7 +301,9 @@ def main(argv=None) -> int:
                 wait_for_control(Path(tc.out), base_tc, args.base, args.steps, args.lr, seed)
             else:
                 train_once(tc, f"{arm}-s{seed}")
-            results["arms"][arm].append(localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"))
+            ck = load_checkpoint(tc.out)[1]
+            results["arms"][arm].append({**localize_once(lc, Path(tc.out), f"{arm}-s{seed}", "confident"),
+                                         "steps": int(ck["step"]), "stop": ck.get("stop")})  # where the arm stopped
             curves[f"{arm}, seed {seed}"] = read_curve(tc.out)
             frames[arm].append(read_json(Path(tc.out) / "localize-confident" / "report.json")["frames"])
             results["summary"] = summarize(base, results["arms"])

@@ -27,7 +27,9 @@ TINY = {
     "render": {"previews": False},
     # one torch thread: a net this small gains nothing from two, and on a busy machine two threads
     # wait on each other (measured: 4 ms vs 0.5 s per step under load)
-    "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "log_every": 10, "threads": 1},
+    # the fixed schedule (the cap): these tests check the pipeline's mechanics on known step counts; the
+    # plateau rule is tests/test_scr_schedule.py's
+    "scr": {"steps": 40, "width": 8, "head_width": 16, "batch_size": 4, "log_every": 10, "threads": 1, "stop": "cap"},
     "finetune": {},  # half the scr steps: 20
     # a 60-step fit renders views far noisier than a real one: view-level pruning off, pixel masks kept
     "select": {"threads": 1, "max_depth_var": 10.0, "max_color_var": 10.0},
@@ -113,6 +115,13 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     assert json.loads((out / "scr" / "config.json").read_text())["restarts"] == SPARSE_RESTARTS == 2
     assert report["results"][0]["data"] == "4 real frames (40 + 20 + 20 steps)" and "(40 + 20 + 20 steps)" in md
     assert json.loads((out / "stages" / "scr.json").read_text())["summary"]["steps"] == 80
+    # why each training stopped, per net, with the validation error on the frames every = 3 left out
+    for net in ("real", "control", "finetuned"):
+        t = report["training"][net]
+        assert t["stop"]["stopped"] == "cap" and t["stop"]["rule"] == "cap" and t["val_frames"] == 8
+        assert all(c["val_end"] > 0 for c in t["stop"]["cycles"])
+    assert [c["end"] for c in report["training"]["real"]["stop"]["cycles"]] == [40, 60, 80]
+    assert "Why each training stopped" in md and "on 8 training-split frames" in md and "| cap | cap | 80 of 80 |" in md
 
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)

@@ -23,7 +23,8 @@ from fastunc.scr_predict import PredictConfig, load_checkpoint, predict_frame, r
 from fastunc.scr_train import TrainConfig, run_train
 
 TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10,
-            restart=0.0, restarts=1)  # one LR cycle unless a test asks for the warm restart(s)
+            restart=0.0, restarts=1,  # one LR cycle unless a test asks for the warm restart(s)
+            stop="cap")  # the fixed schedule unless a test asks for the plateau rule (tests/test_scr_schedule.py)
 
 
 def run_train(cfg, curve_point=learning_curve_point):
@@ -354,7 +355,7 @@ def test_localize_end_to_end(trained, demo, tmp_path):
 def test_cli_l1_baseline_and_localize_all(demo, tmp_path, capsys):
     run = tmp_path / "l1"
     rc = cli.main(["scr", "train", str(demo), "--out", str(run), "--loss", "l1", "--steps", "3", "--every", "4",
-                   "--downscale", "1", "--width", "8", "--batch-size", "2"])
+                   "--downscale", "1", "--width", "8", "--batch-size", "2", "--stop", "cap"])
     assert rc == 0
     net, ckpt = load_checkpoint(run)
     assert not net.evidential and ckpt["train_config"]["loss"] == "l1"
