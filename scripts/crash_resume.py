@@ -1,18 +1,21 @@
 #!/usr/bin/env python
 """Crash-resume harness: SIGKILL a stage at random points, resume it, compare with an uninterrupted run.
 
-    python scripts/crash_resume.py [--stages fit,scr,render,pipeline] [--kills 3] [--seed 0] [--out DIR] [--json PATH]
+    python scripts/crash_resume.py [--stages fit,scr,finetune,render,pipeline] [--kills 3] [--seed 0] [--out DIR]
+                                   [--json PATH]
 
 Stages (on small demo scenes, tiny iteration counts):
 
 * ``fit``: ``fastunc fit --deterministic`` (FitConfig.deterministic; camera refinement and per-frame colour on,
   as the defaults) with a checkpoint every few steps;
 * ``scr``: E-SCRNet training (``fastunc scr train``'s ``run_train``) on one thread (``threads = 1``);
+* ``finetune``: the finetuning of ``scr``'s uninterrupted net (``--init``) under the plateau rule (:data:`FT_TINY`:
+  validation frames, the plateau called mid-run, so its schedule state is resumed as well);
 * ``render``: ``fastunc render FIT --candidates poses.txt --out DIR`` (24 candidate views of a tiny fit, 80 x 60);
 * ``pipeline``: ``fastunc pipeline SCENE --out RUN --engine serial --config CFG`` (:data:`PIPE_SCRIPT` on a
   64 x 48 scene; in-process stages, nets on one thread, the fit deterministic).
 
-fit, scr: one uninterrupted run; then per kill point a fresh run, started as its own process, is killed with
+fit, scr, finetune: one uninterrupted run; then per kill point a fresh run, started as its own process, is killed with
 SIGKILL a random delay after its first checkpoint appeared (uniform in ``[0, --window]`` s, drawn from
 ``--seed``) and resumed (``--resume``) to the end; its final checkpoint is compared with the uninterrupted
 run's tensor by tensor (model, optimiser state, per-frame corrections): ``identical`` is bit-for-bit equality.
@@ -90,8 +93,18 @@ def _finish(p: subprocess.Popen, what: str) -> None:
         raise RuntimeError(f"{what} failed (exit {p.returncode}):\n{err[-2000:]}")
 
 
+#: The finetuning (``fastunc scr train --init``) of the scr stage's uninterrupted net, under the plateau rule with
+#: validation frames (every 2nd frame trained, the others validate) and a tolerance no tiny net meets, so kills land
+#: before and after its plateau decision and its schedule state must resume too
+FT_TINY = {**SCR_TINY, "every": 2, "restart": 0.0, "l1_warmup": 0.0, "stop": "plateau", "val_frames": 4,
+           "val_tol": 0.5, "val_patience": 2}
+
+
 def _config(stage: str, scene: Path, out: Path) -> Path:
-    cfg = {**(FIT_TINY if stage == "fit" else SCR_TINY), "scene": str(scene), "out": str(out)}
+    base = {"fit": FIT_TINY, "scr": SCR_TINY, "finetune": FT_TINY}[stage]
+    cfg = {**base, "scene": str(scene), "out": str(out)}
+    if stage == "finetune":  # from the scr stage's uninterrupted net (run_stage trains it first if missing)
+        cfg["init"] = str(out.parent.parent / "scr" / "straight")
     path = out.parent / f"{out.name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(cfg))
@@ -130,7 +143,7 @@ def compare(run_a: Path, run_b: Path, stage: str) -> dict:
     step = "iteration" if stage == "fit" else "step"
     ta, tb = _tensors(a, stage), _tensors(b, stage)
     worst, worst_key = 0.0, None
-    same = set(ta) == set(tb) and a[step] == b[step]
+    same = set(ta) == set(tb) and a[step] == b[step] and a.get("stop") == b.get("stop")  # (E-SCRNet: its schedule)
     for k in ta:
         if k not in tb or ta[k].shape != tb[k].shape:
             same = False
@@ -171,6 +184,8 @@ def run_stage(stage: str, scene: Path, root: Path, delays: list[float]) -> list[
     """An uninterrupted run of ``stage`` under ``root/stage/straight``, then one killed and resumed run per
     delay (s after the first checkpoint), each compared with it."""
     straight = root / stage / "straight"
+    if stage == "finetune" and not (root / "scr" / "straight" / "checkpoint.pt").is_file():
+        _finish(_start("scr", _config("scr", scene, root / "scr" / "straight"), resume=False), "scr (finetune's base)")
     t0 = time.perf_counter()
     _finish(_start(stage, _config(stage, scene, straight), resume=False), f"{stage} (uninterrupted)")
     print(f"[crash_resume] {stage}: uninterrupted run {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
@@ -219,7 +234,7 @@ RENDER_VOLATILE = ("render_seconds", "rays_per_s", "views_per_minute", "n_render
 #: (checked on the markers instead)
 REPORT_VOLATILE = ("stages", "seconds", "_seconds", "_s", "ms", "_ms", "_ms_mean", "_ms_median",
                    "views_per_minute", "finished")
-STAGE_NAMES = ("fit", "scr", "render", "pipeline")
+STAGE_NAMES = ("fit", "scr", "finetune", "render", "pipeline")
 PIPE_ORDER = ("fit", "candidates", "render", "scr", "select", "finetune", "control", "localize")
 
 
@@ -519,8 +534,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--child", nargs=2, metavar=("STAGE", "CONFIG"), help=argparse.SUPPRESS)
     ap.add_argument("--resume", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--stages", default="fit,scr,render,pipeline",
-                    help="comma-separated: fit, scr, render, pipeline (default all)")
+    ap.add_argument("--stages", default="fit,scr,finetune,render,pipeline",
+                    help="comma-separated: fit, scr, finetune, render, pipeline (default all)")
     ap.add_argument("--kills", type=int, default=3, help="kill points per stage")
     ap.add_argument("--window", type=float, default=4.0, help="kill within this many s after the first checkpoint")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill delays")
@@ -545,7 +560,7 @@ def main(argv=None) -> int:
     rng = random.Random(args.seed)
     rows = []
     for st in stages:
-        if st in ("fit", "scr"):
+        if st in ("fit", "scr", "finetune"):
             rows += run_stage(st, scene, root, [rng.uniform(0.0, args.window) for _ in range(args.kills)])
         elif st == "render":
             rows += run_render(scene, root, [rng.uniform(0.0, 0.9) for _ in range(args.kills)])
@@ -561,7 +576,7 @@ def main(argv=None) -> int:
     from fastunc.bench import machine_info
 
     report = {"machine": machine_info(), "seed": args.seed, "window_s": args.window, "scene": str(scene),
-              "fit_config": FIT_TINY, "scr_config": SCR_TINY, "render_config": RENDER_TINY,
+              "fit_config": FIT_TINY, "scr_config": SCR_TINY, "finetune_config": FT_TINY, "render_config": RENDER_TINY,
               "pipeline_config": PIPE_SCRIPT, "stages": stages, "kills": args.kills, "rows": rows,
               "all_identical": all(r["identical"] and not r["temp_files_left"] for r in rows)}
     path = Path(args.json or root / "crash_resume.json")

@@ -22,7 +22,7 @@ def scene(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", ["fit", "scr"])
+@pytest.mark.parametrize("stage", ["fit", "scr", "finetune"])
 def test_killed_after_the_first_checkpoint_and_resumed_is_bit_identical(scene, tmp_path, stage):
     # kill at once when the first checkpoint appears (delay 0: the run is then surely still going) and at a
     # random point within the next second
@@ -35,6 +35,8 @@ def test_killed_after_the_first_checkpoint_and_resumed_is_bit_identical(scene, t
     import torch
 
     ck = torch.load(tmp_path / stage / "straight" / "checkpoint.pt", weights_only=False)
+    if stage == "finetune":  # the plateau rule decided mid-run (and the resumed runs' schedules matched: compare)
+        assert ck["stop"]["cycles"][0]["reason"] == "plateau" and ck["step"] < cr.FT_TINY["steps"]
     w = ck["model"]["table"] if stage == "fit" else next(iter(ck["state_dict"].values()))
     first = (0,) * w.dim()
     w[first] = torch.nextafter(w[first], torch.tensor(float("inf"), dtype=w.dtype))
