@@ -67,12 +67,12 @@ def register_cli(subparsers) -> None:
                    help=f"how many warm-restart cycles of RESTART × steps follow the first (default: auto, 1, or "
                         f"{SPARSE_RESTARTS} with fewer than {SPARSE_FRAMES} real frames)")
     t.add_argument("--stop", choices=RULES, default=d.stop,
-                   help="plateau (default): each LR cycle holds its peak LR until the error on the validation frames "
-                        "stops improving, then decays and ends, and restarts end when one gains nothing, within the cap "
-                        "that --steps, --restart and --restarts set; cap: the whole cap, cosine cycles")
+                   help="cap (default): the whole schedule that --steps, --restart and --restarts set, cosine cycles; "
+                        "plateau: each LR cycle holds its peak LR until the error on the validation frames stops "
+                        "improving, then decays and ends, and restarts end when one gains nothing, within that cap")
     t.add_argument("--val-frames", type=int, default=d.val_frames,
-                   help="validation frames for --stop plateau: training-split frames that --every leaves out "
-                        "(default %(default)s; 0: none, the cap runs)")
+                   help="validation frames (the plateau rule's signal; logged under either rule): training-split "
+                        "frames that --every leaves out (default %(default)s; 0: none, the cap runs)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
                    help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")

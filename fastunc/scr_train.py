@@ -105,9 +105,10 @@ class TrainConfig:
     real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
     l1_warmup: float = 0.3  # evidential head: fraction of the steps trained with the L1 loss on γ first (the NIG
     # loss alone shrinks the gradients of far-off pixels: demo, 500 steps, median 141.7 cm without, 20.6 cm with)
-    stop: str = "plateau"  # "plateau": each LR cycle holds its peak LR until the validation error stops improving,
-    # then decays over val_anneal of its steps and ends, and restarts stop when one gains nothing, all within the
-    # cap that steps/restart/restarts set; "cap": the whole cap, cosine cycles (fastunc.scr_schedule).
+    stop: str = "cap"  # "cap": the whole schedule that steps/restart/restarts set, cosine cycles; "plateau": each LR
+    # cycle holds its peak LR until the validation error stops improving, then decays over val_anneal of its steps
+    # and ends, and restarts stop when one gains nothing, within that cap (fastunc.scr_schedule). Not the default:
+    # it fired on no base of RedKitchen ds2 or the demo, and cost the finetuning arms ~5 points (docs/RESULTS.md).
     # Validation: val_frames frames of the training split that ``every`` leaves out (a report under "cap")
     val_frames: int = 16  # validation frames (evenly spaced among the left-out ones; 0 = none: the cap runs)
     val_patience: int = 4  # observations (OBSERVATIONS a cycle) without a val_tol improvement that call the plateau

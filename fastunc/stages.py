@@ -207,7 +207,7 @@ def stage_configs(cfg: PipelineConfig) -> dict:
                           **d).validate()
     scr_d = _fields(TrainConfig, cfg.scr, "[scr]", _FORBIDDEN["scr"])
     scr = TrainConfig(scene=cfg.scene, out=str(run / "scr"), **common, **scr_d)
-    # from a trained net: one cycle, and its whole cosine cap whatever [scr]'s stopping rule: on the demo (3 seeds,
+    # from a trained net: one cycle, and its whole cosine cap even where [scr] stops on its plateau: on the demo (3 seeds,
     # one base) plateau-stopped arms ran 455-630 of 700 steps and lost ~5 points in both arms (control 67.5 vs
     # 73.3 %, views 75.8 vs 80.8 %) with a noisier comparison (+8.3 ± 13.3 vs +7.5 ± 2.0): docs/RESULTS.md
     ft_d = {"steps": max(1, scr.steps // 2), "l1_warmup": 0.0, "restart": 0.0, "stop": "cap",

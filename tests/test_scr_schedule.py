@@ -174,7 +174,7 @@ def test_trainer_stops_on_the_plateau_without_a_test_split_and_resumes_identical
     why; killed mid-run and resumed, it ends bit-identical and takes the same decisions; --stop cap runs the
     whole cap."""
     cfg = TrainConfig(scene=str(no_test_split), out=str(tmp_path / "full"), steps=100, seed=4, every=4,
-                      val_frames=4, val_tol=0.5, val_patience=2, **TINY)
+                      stop="plateau", val_frames=4, val_tol=0.5, val_patience=2, **TINY)
     seen = []
     real = st.validation_error
     monkeypatch.setattr(st, "validation_error", lambda net, views: seen.append([v.name for v in views]) or real(net, views))
