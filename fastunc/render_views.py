@@ -76,7 +76,7 @@ import numpy as np
 
 from .candidates import in_bounds
 from .geometry import check_intrinsics, scale_intrinsics
-from .io import atomic_save_npz, atomic_write_json, atomic_write_png, atomic_write_text, read_json
+from .io import atomic_save_npz, atomic_write_json, atomic_write_png, atomic_write_text, read_json, remove_stale_temps
 from .poses import read_pose_matrix, read_matrix, read_poses
 from .progress import progress_bar
 from .scene import SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_HW, Frame, load_scene, read_rgb
@@ -373,6 +373,9 @@ def render_views(cfg: RenderConfig, progress: bool = True) -> dict:
     fdir, pdir = out / "frames", out / "previews"
     if cfg.force:
         _remove_stale(out, len(views))
+    for d in (out, fdir, pdir):  # writes a kill cut short (a re-run continues with the views that are complete)
+        for p in remove_stale_temps(d):
+            log.info("removed %s, left by an interrupted write", p)
     atomic_write_json(out / MANIFEST, {**manifest, "views": [v.pose_id for v in views]})
     atomic_write_text(out / "camera-intrinsics.txt", _matrix_text(views[0].K))
     from .kernels.runtime import init_taichi

@@ -54,6 +54,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import logging
 import math
 import shutil
 import sys
@@ -63,11 +64,13 @@ from pathlib import Path
 from typing import Callable
 
 from .config import check_fields
-from .io import atomic_write_json, read_json
+from .io import atomic_write_json, read_json, remove_stale_temps
 
 __all__ = ["PipelineConfig", "STAGES", "OUTPUTS", "SECTIONS", "NETS", "STAGE_FUNCS", "DEMO_SETTINGS", "stage_configs",
            "prepare_run", "run_stage", "marker_path", "read_marker", "ensure_demo_scene", "file_config", "cli_settings",
            "say"]
+
+log = logging.getLogger(__name__)
 
 #: Stage name -> the stages whose outputs it reads, in running order.
 STAGES: dict[str, tuple[str, ...]] = {
@@ -343,6 +346,18 @@ def _stage_localize(lcs: dict, run: Path) -> dict:
     return {name: run_localize(lc, frames=frames)["summary"] for name, lc in lcs.items()}
 
 
+def _remove_stale_temps(run: Path, stage: str) -> None:
+    """Before an interrupted stage resumes: the temporary files its killed writes left in its outputs and in
+    ``RUN/stages`` (:func:`fastunc.io.remove_stale_temps`, every folder under each output)."""
+    folders = [run / "stages"]
+    for name in OUTPUTS[stage]:
+        p = run / name
+        folders += [p, *(q for q in p.rglob("*") if q.is_dir())] if p.is_dir() else [p.parent]
+    for d in folders:
+        for t in remove_stale_temps(d):
+            log.info("removed %s, left by an interrupted write", t)
+
+
 #: Stage name -> function, looked up when the stage runs (tests replace entries).
 STAGE_FUNCS: dict[str, Callable] = {
     "fit": _stage_fit, "candidates": _stage_candidates, "render": _stage_render, "scr": _stage_train,
@@ -449,6 +464,7 @@ def run_stage(cfg: PipelineConfig, stage: str, *, configs: dict | None = None, r
         progress(f"{tag}: {why}: running from scratch" if had and why else f"{tag}: running")
     else:
         progress(f"{tag}: resuming the interrupted run")
+        _remove_stale_temps(run, stage)
     marker_path(run, stage).unlink(missing_ok=True)
     atomic_write_json(marker_path(run, stage, started=True), {"stage": stage, "settings": settings,
                                                           **({"invocation": invocation} if invocation else {})})

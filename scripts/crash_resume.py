@@ -173,11 +173,12 @@ def kill_and_resume(stage: str, scene: Path, out: Path, delay: float, poll: floa
     p.communicate()
     step_key = "iteration" if stage == "fit" else "step"
     at = int(torch.load(ck, weights_only=False, map_location="cpu")[step_key]) if ck.exists() else None
-    leftovers = sorted(f.name for f in out.iterdir() if f.name.endswith(".tmp"))
+    at_kill = sorted(f.name for f in out.iterdir() if f.name.endswith(".tmp"))  # a write the kill cut short
     r = _start(stage, cfg, resume=True)
     _finish(r, f"{stage} --resume after a kill")
     return {"stage": stage, "delay_s": round(delay, 3), "killed": killed, "checkpoint_step_at_kill": at,
-            "temp_files_left": leftovers}
+            "temps_at_kill": at_kill,  # what the resume must clear: none may be left after it
+            "temp_files_left": sorted(f.name for f in out.iterdir() if f.name.endswith(".tmp"))}
 
 
 def run_stage(stage: str, scene: Path, root: Path, delays: list[float]) -> list[dict]:
@@ -424,10 +425,11 @@ def run_render(scene: Path, root: Path, fractions: list[float]) -> list[dict]:
         delay = f * max(total - at, 0.0)
         killed, _ = _wait_kill(_start("cli", cfg, resume=False), first(out), delay)
         views_at_kill = len(list((out / "frames").glob("*.color.png"))) if (out / "frames").is_dir() else 0
-        leftovers = sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp*"))
+        at_kill = sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp*"))
         _finish(_start("cli", cfg, resume=False), "render re-run after a kill")
         row = {"stage": "render", "delay_s": round(delay, 3), "killed": killed, "views_at_kill": views_at_kill,
-               "temp_files_left": leftovers, **compare_render(straight, out)}
+               "temps_at_kill": at_kill, "temp_files_left": sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp*")),
+               **compare_render(straight, out)}
         rows.append(row)
         print(f"[crash_resume] render kill {i}: +{delay:.2f} s, killed={killed} with {views_at_kill}/"
               f"{row['views']} views, identical={row['identical']} {row['differences'][:2]}", file=sys.stderr,

@@ -100,3 +100,20 @@ def test_pipeline_killed_between_stages_and_rerun_skips_exactly_the_finished_one
     (resumed / "report.json").write_text(json.dumps(r))
     diff = cr.compare_pipeline(tmp_path / "pipeline" / "straight", resumed)
     assert not diff["identical"] and diff["differences"][0].startswith("report.json.fit.psnr")
+
+
+def test_a_rerun_render_clears_the_temporary_files_a_kill_left(scene, tmp_path):
+    # a kill in the middle of a view's write leaves .NAME.XXXX.tmp (atomic writes): the re-run removes them and
+    # renders what is missing, the complete views kept
+    fit_run, poses = cr.render_setup(scene, tmp_path)
+    out = tmp_path / "r"
+    argv = [str(a) for a in cr._render_argv(fit_run, poses, out)]
+    from fastunc.cli import main
+
+    assert main(argv) == 0
+    stale = [out / "frames" / ".frame-000002.unc.npz.k1ll3d00.tmp", out / ".summary.json.k1ll3d00.tmp"]
+    for p in stale:
+        p.write_bytes(b"partial")
+    (out / "frames" / "frame-000004.color.png").unlink()  # a view the kill had not finished
+    assert main(argv) == 0
+    assert not any(p.exists() for p in stale) and (out / "frames" / "frame-000004.color.png").is_file()

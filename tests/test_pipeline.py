@@ -73,9 +73,18 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     stamps = {p: p.stat().st_mtime_ns for p in (fit_ckpt, out / "scr" / "checkpoint.pt",
                                                 out / "render" / "summary.json", out / "select" / "selection.json")}
 
+    # a SIGKILL during one of the interrupted stage's writes would leave its temporary file: the resume clears it
+    (out / "finetune").mkdir(exist_ok=True)
+    stale = [out / "finetune" / ".checkpoint.pt.k1ll3d00.tmp", out / "stages" / ".finetune.json.k1ll3d00.tmp"]
+    for p in stale:
+        p.write_bytes(b"partial")
+    keep = out / "select" / ".selection.json.k1ll3d00.tmp"  # a finished stage is not touched
+    keep.write_bytes(b"partial")
     monkeypatch.setitem(sg.STAGE_FUNCS, "finetune", real_finetune)
     lines.clear()
     report = run_pipeline(_cfg(scene, out), progress=lines.append)
+    assert not any(p.exists() for p in stale) and keep.exists()
+    keep.unlink()
     assert _status(report) == {"fit": "skipped", "candidates": "skipped", "render": "skipped", "scr": "skipped",
                                "select": "skipped", "finetune": "ran", "control": "ran", "localize": "ran"}
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # finished stages untouched
