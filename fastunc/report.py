@@ -112,9 +112,8 @@ def write_report(cfg: PipelineConfig, ran: set[str], seconds: float) -> dict:
         "figures": sorted(p.name for p in figs.glob("*.png")),
         "stages": stages,
         "comparison": comparison(results),
-        "training": {n: {"steps": (markers[NETS[n][0]].get("summary") or {}).get("steps"),
-                         "val_frames": (markers[NETS[n][0]].get("summary") or {}).get("val_frames"),
-                         "stop": (markers[NETS[n][0]].get("summary") or {}).get("stop")} for n in names},
+        "training": {n: {k: (markers[NETS[n][0]].get("summary") or {}).get(k) for k in ("steps", "val_frames", "stop")}
+                     for n in names},
         "total_stage_seconds": float(np.nansum([s["seconds"] for s in stages])),
         "this_invocation_seconds": seconds,
     }

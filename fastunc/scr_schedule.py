@@ -40,11 +40,9 @@ OBSERVATIONS = 20
 
 
 def lr_factor(progress: float) -> float:
-    """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak."""
-    if progress < 0.05:
-        return 0.1 + 0.9 * progress / 0.05
-    p = min(1.0, (progress - 0.05) / 0.95)
-    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * p))
+    """1-cycle schedule: linear warm-up over the first 5 %, cosine decay to 1 % of the peak (a
+    :func:`wsd_factor` whose decay starts where the warm-up ends)."""
+    return wsd_factor(progress, 0.05)
 
 
 def wsd_factor(progress: float, decay_from: float) -> float:
@@ -104,7 +102,7 @@ class Schedule:
 
     @property
     def index(self) -> int:
-        """0-based index of the running (or last) cycle."""
+        """0-based index of the running cycle: the number of finished ones (:attr:`current_index` once over)."""
         return len(self.done)
 
     @property
@@ -181,6 +179,13 @@ class Schedule:
             return False
         self.cycle = Cycle(start=step, steps=int(self.lengths[self.index]))
         return True
+
+    def resume_legacy(self, cycle: int, start: int) -> None:
+        """State of a checkpoint from before the plateau rule (it saved only its ``cycle`` index and that
+        cycle's ``start`` step): the earlier cycles ran their cap steps in full."""
+        self.done = [Cycle(start=sum(self.lengths[:i]), steps=self.lengths[i], end=sum(self.lengths[:i + 1]),
+                           reason="steps") for i in range(cycle)]
+        self.cycle, self.stopped = Cycle(start=start, steps=self.lengths[cycle]), ""
 
     def stop_budget(self, step: int, value: float | None) -> None:
         """Training stopped by its wall-clock budget at ``step`` (inside the running cycle)."""

@@ -40,7 +40,7 @@ from .scene import load_spaced, scene_bounds
 from .scr_data import (BatchOrder, SCRDataset, ViewTargets, extra_source, frame_targets, heldout_frames, load_frames,
                        load_render_views)
 from .scr_net import NetConfig, SCRNet
-from .scr_schedule import PLATEAU_START, RULES, Cycle, Schedule
+from .scr_schedule import PLATEAU_START, RULES, Schedule
 from .scr_predict import CKPT_FORMAT, CKPT_VERSION, load_checkpoint, save_checkpoint
 from .threads import follow_grant, torch_threads
 
@@ -411,19 +411,14 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
         opt.load_state_dict(resume_ckpt["optimizer"])
         rng.bit_generator.state = resume_ckpt["rng_state"]
         step, elapsed0 = int(resume_ckpt["step"]), float(resume_ckpt.get("train_seconds", 0.0))
+        in_cycle = int(resume_ckpt.get("cycle", 0))  # 0-based: the running (or last) one
+        if in_cycle >= len(lengths):
+            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {in_cycle + 1}, but restart={cfg.restart}, "
+                             f"restarts={cfg.restarts} gives {len(lengths)} cycle(s)")
         if "schedule" in resume_ckpt:
             sched.load_state_dict(resume_ckpt["schedule"])
-        else:  # a checkpoint from before the plateau rule: the cycle it was in, the earlier ones run in full
-            cycle, start = int(resume_ckpt.get("cycle", 0)), int(resume_ckpt.get("cycle_start", 0))
-            if cycle >= len(lengths):
-                raise ValueError(f"--resume: {ckpt_file} is in LR cycle {cycle + 1}, but restart={cfg.restart}, "
-                                 f"restarts={cfg.restarts} gives {len(lengths)} cycle(s)")
-            sched.done = [Cycle(start=sum(lengths[:i]), steps=lengths[i], end=sum(lengths[:i + 1]), reason="steps")
-                          for i in range(cycle)]
-            sched.cycle = Cycle(start=start, steps=lengths[cycle])
-        if sched.current_index >= len(lengths):
-            raise ValueError(f"--resume: {ckpt_file} is in LR cycle {sched.current_index + 1}, but restart={cfg.restart}, "
-                             f"restarts={cfg.restarts} gives {len(lengths)} cycle(s)")
+        else:  # a checkpoint from before the plateau rule
+            sched.resume_legacy(in_cycle, int(resume_ckpt.get("cycle_start", 0)))
         sched.resume(step)  # a finished run: the steps a raised cap (or the budget) left
         log.info("resume: %s at step %d (cycle %d/%d)", ckpt_file, step, sched.index + 1, len(lengths))
 
