@@ -13,6 +13,7 @@ complete one (or none), so the stage resumes from its last good checkpoint once 
 from __future__ import annotations
 
 import errno
+import glob
 import io
 import json
 import os
@@ -104,12 +105,14 @@ def make_dirs(path) -> Path:
     return path
 
 
-def remove_stale_temps(folder) -> list[Path]:
+def remove_stale_temps(folder, names=None) -> list[Path]:
     """Remove the temporary files an interrupted :func:`atomic_write_bytes` left in ``folder`` (a SIGKILL
-    mid-write cannot clean up): ``.NAME.XXXXXXXX.tmp`` beside each ``NAME``. Call it when a stage resumes into
-    its own folder, before it writes; returns what was removed."""
+    mid-write cannot clean up): ``.NAME.XXXXXXXX.tmp`` beside each ``NAME``; with ``names``, only those of these
+    file names (a command that writes into a folder it shares, e.g. ``fastunc select`` into the render folder).
+    Call it when a stage resumes into its own folder, before it writes; returns what was removed."""
     removed = []
-    for p in Path(folder).glob(".*.tmp"):
+    patterns = [".*.tmp"] if names is None else [f".{glob.escape(n)}.*.tmp" for n in names]
+    for p in (q for pat in patterns for q in Path(folder).glob(pat)):
         if p.is_file():
             p.unlink(missing_ok=True)
             removed.append(p)

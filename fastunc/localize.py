@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_json, atomic_write_text
+from .io import atomic_write_json, atomic_write_text, remove_stale_temps
 from .metrics import auroc
 from .localizer import (CALIB_SOURCES, ESTIMATE_BOUNDS, THRESHOLDS, LocalizeConfig, Localizer, calibration_subset,
                         read_intrinsics, summarize_errors)
@@ -212,6 +212,8 @@ def _unique_names(recs: list[dict]) -> None:
 
 
 def _write_outputs(out: Path, cfg: LocalizeConfig, loc: Localizer, recs: list[dict], overlap: list[str]) -> dict:
+    for t in remove_stale_temps(out) if out.is_dir() else []:  # an earlier run killed mid-write
+        log.info("removed %s, left by an interrupted write", t)
     gt = [r for r in recs if r["c2w_gt"] is not None]
     ok = [r for r in recs if r["ok"]]
     summary = {"n_queries": len(recs), "n_localized": len(ok), "n_with_ground_truth": len(gt),

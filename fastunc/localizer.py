@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from .geometry import backproject, check_intrinsics, invert_pose, pose_errors
-from .io import atomic_write_json, read_json
+from .io import atomic_write_json, read_json, remove_stale_temps
 from .pose_calibration import BOUNDS, LEVERS, MEASURES, PoseCalibration, fit_calibration, raw_measures, uncalibrated
 from .pose_solvers import (MODES, SOLVERS, kabsch_covariance, pnp_covariance, ransac_kabsch, ransac_pnp,
                            select_correspondences)
@@ -452,6 +452,7 @@ class Localizer:
             recs = self._calibration_records()
             K, hw = self.camera
             try:
+                remove_stale_temps(path.parent, [path.name])  # a load killed while it wrote the cache
                 atomic_write_json(path, {"key": key, "records": recs, "camera": {"K": K.tolist(), "hw": list(hw)},
                                          "train_poses": self.train_poses.tolist()})
             except OSError as e:  # a read-only map still localizes; it localizes them again next time

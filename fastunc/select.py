@@ -78,7 +78,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io import atomic_write_json, atomic_write_png, atomic_write_text, read_json
+from .io import atomic_write_json, atomic_write_png, atomic_write_text, read_json, remove_stale_temps
 from .scene import load_scene
 from .scr_data import STRIDE, load_render_views
 from .scr_predict import load_checkpoint, predict_frame, uncertainty_preview
@@ -244,6 +244,9 @@ def run_select(cfg: SelectConfig) -> dict:
         raise ValueError(f"{cfg.scr_run}: selection needs the evidential head's epistemic uncertainty; "
                          "this is an L1 SCRNet")
     tc = ckpt["train_config"]
+    out = cfg.out_path()
+    for t in remove_stale_temps(out.parent, [out.name, out.with_suffix(".csv").name, out.with_suffix(".png").name]):
+        log.info("removed %s, left by an interrupted write", t)  # a killed earlier run of this selection
 
     views = []
     for r in rows:
@@ -283,7 +286,6 @@ def run_select(cfg: SelectConfig) -> dict:
     if len(chosen) < cfg.k:
         log.warning("select: only %d views survived pruning, fewer than k = %d: all are kept", len(chosen), cfg.k)
 
-    out = cfg.out_path()
     abs_root = root.resolve()
     rel_root = os.path.relpath(abs_root, out.resolve().parent)
     counts = {"views": len(views), "scored": len(scores), "selected": len(chosen),

@@ -54,7 +54,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .io import atomic_write_json, atomic_write_text
+from .io import atomic_write_json, atomic_write_text, remove_stale_temps
 from .stages import DEMO_SETTINGS, STAGES, PipelineConfig, cli_settings, file_config
 from .units import MEMORY_GB, Unit, check_units, demo_scene_unit, pipeline_units, seed_settings
 
@@ -398,6 +398,8 @@ class Sweep:
         self.configs = {(name, seed): base.merged({"scene": str(scene), "out": str(self.out / name / f"s{seed}"),
                                                    **seed_settings(seed)}).validate()
                         for name, scene in scenes.items() for seed in range(seeds)}
+        for t in remove_stale_temps(self.out, ("sweep.json", "sweep.md")):  # a killed sweep's table write
+            log.info("removed %s, left by an interrupted write", t)
 
     def units(self, redo: tuple[str, ...] = ()) -> list[Unit]:
         units = [Unit("demo/scene", demo_scene_unit, (str(self.out / "demo"), _say), memory_gb=MEMORY_GB["scene"])] \

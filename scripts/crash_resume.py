@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Crash-resume harness: SIGKILL a stage at random points, resume it, compare with an uninterrupted run.
 
-    python scripts/crash_resume.py [--stages fit,scr,finetune,render,pipeline] [--kills 3] [--seed 0] [--out DIR]
-                                   [--json PATH]
+    python scripts/crash_resume.py [--stages fit,scr,finetune,render,select,pipeline,sweep] [--kills 3] [--seed 0]
+                                   [--out DIR] [--json PATH]
 
 Stages (on small demo scenes, tiny iteration counts):
 
@@ -12,6 +12,9 @@ Stages (on small demo scenes, tiny iteration counts):
 * ``finetune``: the finetuning of ``scr``'s uninterrupted net (``--init``) under the plateau rule (:data:`FT_TINY`:
   validation frames, the plateau called mid-run, so its schedule state is resumed as well);
 * ``render``: ``fastunc render FIT --candidates poses.txt --out DIR`` (24 candidate views of a tiny fit, 80 x 60);
+* ``select``: ``fastunc select RENDER --scr NET`` (:data:`SELECT_ARGS`) on the render stage's views with the scr
+  stage's net;
+* ``sweep``: ``fastunc sweep SCENE --seeds 2 --engine serial`` of the pipeline of :data:`PIPE_TINY`;
 * ``pipeline``: ``fastunc pipeline SCENE --out RUN --engine serial --config CFG`` (:data:`PIPE_SCRIPT` on a
   64 x 48 scene; in-process stages, nets on one thread, the fit deterministic).
 
@@ -26,6 +29,13 @@ render: killed after its first view's colour PNG appeared plus a random share (0
 uninterrupted render's time, then the same command again; every ``frames/`` file compared (PNGs and poses
 byte for byte, the ``unc.npz`` arrays bit for bit: the zip headers carry a write time) and ``summary.json``
 without :data:`RENDER_VOLATILE` (timings and the rendered / skipped counts of the invocation).
+
+select: killed a random share (0.5-1) of the uninterrupted run's time in (its start-up included), then the same
+command again; selection.json compared without its wall time, its CSV and figure byte for byte.
+
+sweep: killed right after a random seed's random stage marker appeared or at a random share of its time, then the
+same command again; sweep.json (without timings) and every seed's pipeline outputs compared as the pipeline's, and
+per seed folder the stages checked against the markers present at the kill as below.
 
 pipeline: killed either right after a random stage's marker ``RUN/stages/STAGE.json`` appeared (between
 stages) or at a random share of the uninterrupted run's time, then the same command again; compared:
@@ -235,7 +245,7 @@ RENDER_VOLATILE = ("render_seconds", "rays_per_s", "views_per_minute", "n_render
 #: (checked on the markers instead)
 REPORT_VOLATILE = ("stages", "seconds", "_seconds", "_s", "ms", "_ms", "_ms_mean", "_ms_median",
                    "views_per_minute", "finished")
-STAGE_NAMES = ("fit", "scr", "finetune", "render", "pipeline")
+STAGE_NAMES = ("fit", "scr", "finetune", "render", "select", "pipeline", "sweep")
 PIPE_ORDER = ("fit", "candidates", "render", "scr", "select", "finetune", "control", "localize")
 
 
@@ -343,21 +353,33 @@ def _pipe_argv(scene: Path, run: Path, cfg: Path) -> list:
     return ["pipeline", scene, "--out", run, "--engine", "serial", "--config", cfg]
 
 
-def _stage_events(stderr: str) -> dict[str, str]:
-    """The pipeline's stage lines -> {stage: skipped | ran | resumed}."""
+def _stage_events(stderr: str) -> dict[tuple[str, str], str]:
+    """The stage lines of a pipeline (``[pipeline] i/n STAGE: ...``) or a sweep (``[SCENE/sSEED] i/n STAGE: ...``)
+    -> {(tag, stage): skipped | ran | resumed}."""
     ev = {}
     for line in stderr.splitlines():
-        m = re.match(r"\[pipeline\] \d+/\d+ (\w+): (.*)", line)
+        m = re.match(r"\[([^\]]+)\] \d+/\d+ (\w+): (.*)", line)
         if not m:
             continue
-        stage, what = m.groups()
+        tag, stage, what = m.groups()
         if what.startswith("complete, skipped"):
-            ev[stage] = "skipped"
+            ev[tag, stage] = "skipped"
         elif what.startswith("resuming"):
-            ev[stage] = "resumed"
+            ev[tag, stage] = "resumed"
         elif "running" in what:
-            ev[stage] = "ran"
+            ev[tag, stage] = "ran"
     return ev
+
+
+def _stage_checks(done: dict[str, int], after: dict[str, int], ev: dict[str, str]) -> dict:
+    """One pipeline run folder's stages across a kill: ``done`` / ``after`` its markers at the kill / at the end
+    (:func:`_markers`), ``ev`` the re-run's stage lines for it: finished stages that ran again (or whose marker
+    changed), unfinished ones that were skipped, markers missing at the end."""
+    complete = [s for s in PIPE_ORDER if s in done]
+    return {"complete_at_kill": complete,
+            "rerun_finished": [s for s in complete if ev.get(s) != "skipped" or after.get(s) != done[s]],
+            "skipped_unfinished": [s for s in PIPE_ORDER if s not in done and ev.get(s) == "skipped"],
+            "markers_missing_after": [s for s in PIPE_ORDER if s not in after]}
 
 
 def compare_pipeline(a: Path, b: Path) -> dict:
@@ -467,23 +489,143 @@ def run_pipeline_kills(scene: Path, root: Path, points: list, config: dict | Non
         _, err = r.communicate()
         if r.returncode != 0:
             raise RuntimeError(f"pipeline re-run after a kill failed (exit {r.returncode}):\n{err[-2000:]}")
-        ev = _stage_events(err)
-        after = _markers(run)
-        complete = [s for s in PIPE_ORDER if s in done and s != "scene"]
-        rerun_finished = [s for s in complete if ev.get(s) != "skipped" or after.get(s) != done[s]]
-        skipped_unfinished = [s for s in PIPE_ORDER if s not in done and ev.get(s) == "skipped"]
-        missing = [s for s in PIPE_ORDER if s not in after]
+        ev = {st: what for (tag, st), what in _stage_events(err).items() if tag == "pipeline"}
+        checks = _stage_checks(done, _markers(run), ev)
         row = {"stage": "pipeline", "kill": pt if isinstance(pt, str) else f"{pt:.2f} of the run",
-               "delay_s": round(delay, 3), "killed": killed, "complete_at_kill": complete,
-               "started_at_kill": started, "rerun": ev, "rerun_finished": rerun_finished,
-               "skipped_unfinished": skipped_unfinished, "markers_missing_after": missing,
+               "delay_s": round(delay, 3), "killed": killed, **checks,
+               "started_at_kill": started, "rerun": ev,
                "temp_files_left": sorted(str(p.relative_to(run)) for p in run.rglob("*.tmp*")),
                **compare_pipeline(straight, run)}
-        row["identical"] = row["identical"] and not (rerun_finished or skipped_unfinished or missing)
+        row["identical"] = row["identical"] and not (checks["rerun_finished"] or checks["skipped_unfinished"]
+                                                     or checks["markers_missing_after"])
         rows.append(row)
-        print(f"[crash_resume] pipeline kill {i} ({row['kill']}): killed={killed}, complete {complete}, "
+        print(f"[crash_resume] pipeline kill {i} ({row['kill']}): killed={killed}, complete {checks['complete_at_kill']}, "
               f"started {started}; re-run {ev}; identical={row['identical']} {row['differences'][:2]}",
               file=sys.stderr, flush=True)
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# select and the sweep: run as the CLI, killed at a random time (the sweep also between stages)
+
+#: ``fastunc select`` on the render stage's uninterrupted views with the scr stage's uninterrupted net (both made if
+#: missing): 5 of 24 views, nothing pruned by the tiny fit's noisy variances, one torch thread
+SELECT_ARGS = ["-k", 5, "--min-reliable-fraction", 0, "--max-depth-var", 10, "--max-color-var", 10,
+               "--pixel-thresholds", 10, 10, 0, "--threads", 1]
+#: selection.json keys left out of the comparison (the selection's wall time)
+SELECT_VOLATILE = ("seconds",)
+#: the sweep: the pipeline of :data:`PIPE_TINY` on the pipeline scene with this many seeds, serially
+SWEEP_SEEDS = 2
+
+
+def select_setup(scene: Path, root: Path) -> tuple[Path, Path]:
+    """The render folder and the E-SCRNet the select kills use: the render and scr stages' uninterrupted runs."""
+    render, scr = root / "render" / "straight", root / "scr" / "straight"
+    if not (render / "summary.json").is_file():
+        fit_run, poses = render_setup(scene, root)
+        _finish(_start("cli", _cli_config(root / "render" / "straight.json", _render_argv(fit_run, poses, render)),
+                       resume=False), "render for select")
+    if not (scr / "checkpoint.pt").is_file():
+        _finish(_start("scr", _config("scr", scene, scr), resume=False), "scr for select")
+    return render, scr
+
+
+def compare_select(a: Path, b: Path) -> dict:
+    """Two select outputs: selection.json without :data:`SELECT_VOLATILE` (output paths replaced), the CSV and
+    the figure byte for byte."""
+    diffs = []
+    ja, jb = (_json_strip(json.loads((d / "selection.json").read_text()), SELECT_VOLATILE, {str(d): "OUT"})
+              for d in (a, b))
+    d = _first_difference(ja, jb, "selection.json")
+    if d:
+        diffs.append(d)
+    for name in ("selection.csv", "selection.png"):
+        if (a / name).is_file() != (b / name).is_file():
+            diffs.append(f"{name}: only in {'straight' if (a / name).is_file() else 'resumed'}")
+        elif (a / name).is_file() and (a / name).read_bytes() != (b / name).read_bytes():
+            diffs.append(f"{name}: differs")
+    return {"identical": not diffs, "differences": diffs[:10], "selected": len(jb["selected_frames"])}
+
+
+def run_select_kills(scene: Path, root: Path, fractions: list[float]) -> list[dict]:
+    """``fastunc select`` uninterrupted, then per kill point a fresh one SIGKILLed ``fraction`` of the uninterrupted
+    run's time in (its start-up included), run again (the same command), compared."""
+    render, scr = select_setup(scene, root)
+    argv = lambda out: ["select", render, "--scr", scr, *SELECT_ARGS, "--out", out / "selection.json"]  # noqa: E731
+    straight = root / "select" / "straight"
+    total, _ = _timed("cli", _cli_config(root / "select" / "straight.json", argv(straight)), "select (uninterrupted)")
+    print(f"[crash_resume] select: uninterrupted run {total:.1f} s", file=sys.stderr, flush=True)
+    if not json.loads((straight / "selection.json").read_text())["selected_frames"]:
+        raise RuntimeError(f"{straight}: the uninterrupted select kept no view (no figure): nothing worth comparing")
+    rows = []
+    for i, f in enumerate(fractions):
+        out = root / "select" / f"kill{i}"
+        cfg = _cli_config(root / "select" / f"kill{i}.json", argv(out))
+        killed, _ = _wait_kill(_start("cli", cfg, resume=False), lambda: True, f * total)
+        written = sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) if out.is_dir() else []
+        at_kill = sorted(p.name for p in out.glob(".*.tmp")) if out.is_dir() else []
+        _finish(_start("cli", cfg, resume=False), "select re-run after a kill")
+        row = {"stage": "select", "delay_s": round(f * total, 3), "killed": killed, "written_at_kill": written,
+               "temps_at_kill": at_kill, "temp_files_left": sorted(p.name for p in out.glob(".*.tmp")),
+               **compare_select(straight, out)}
+        rows.append(row)
+        print(f"[crash_resume] select kill {i}: +{row['delay_s']:.2f} s, killed={killed} with {written or 'nothing'} "
+              f"written, identical={row['identical']} {row['differences'][:2]}", file=sys.stderr, flush=True)
+    return rows
+
+
+def run_sweep_kills(scene: Path, root: Path, points: list) -> list[dict]:
+    """``fastunc sweep SCENE --seeds SWEEP_SEEDS --engine serial`` (:data:`PIPE_TINY`) uninterrupted, then per kill
+    point a fresh sweep SIGKILLed a fraction of the uninterrupted run's time in or right after a seed's stage marker
+    appeared (``"after:sSEED/STAGE"``), and run again: sweep.json (without timings) and every seed's pipeline
+    outputs compared (:func:`compare_pipeline`), and per seed folder the re-run's stage lines checked against the
+    markers at the kill (:func:`_stage_checks`)."""
+    cfg = root / "sweep" / "config.json"
+    cfg.parent.mkdir(parents=True, exist_ok=True)
+    cfg.write_text(json.dumps(PIPE_TINY))
+    argv = lambda out: ["sweep", scene, "--seeds", SWEEP_SEEDS, "--out", out, "--engine", "serial",  # noqa: E731
+                        "--config", cfg]
+    seeds = [f"s{k}" for k in range(SWEEP_SEEDS)]
+    straight = root / "sweep" / "straight"
+    total, _ = _timed("cli", _cli_config(root / "sweep" / "straight.json", argv(straight)), "sweep (uninterrupted)")
+    print(f"[crash_resume] sweep: uninterrupted run {total:.1f} s", file=sys.stderr, flush=True)
+    rows = []
+    for i, pt in enumerate(points):
+        out = root / "sweep" / f"kill{i}"
+        ccfg = _cli_config(root / "sweep" / f"kill{i}.json", argv(out))
+        if isinstance(pt, str):  # after:sSEED/STAGE
+            seed, stage = pt.split(":", 1)[1].split("/")
+            ready, delay = (lambda s=seed, st=stage, o=out: (o / scene.name / s / "stages" / f"{st}.json").is_file()), 0.0
+        else:
+            ready, delay = (lambda: True), pt * total
+        killed, _ = _wait_kill(_start("cli", ccfg, resume=False), ready, delay)
+        done = {s: _markers(out / scene.name / s) for s in seeds}
+        r = _start("cli", ccfg, resume=False)
+        _, err = r.communicate()
+        if r.returncode != 0:
+            raise RuntimeError(f"sweep re-run after a kill failed (exit {r.returncode}):\n{err[-2000:]}")
+        ev = _stage_events(err)
+        checks = {s: _stage_checks(done[s], _markers(out / scene.name / s),
+                                   {st: w for (tag, st), w in ev.items() if tag == f"{scene.name}/{s}"}) for s in seeds}
+        diffs = []
+        ja, jb = (_json_strip(json.loads((d / "sweep.json").read_text()), REPORT_VOLATILE, {str(d): "OUT"})
+                  for d in (straight, out))
+        d = _first_difference(ja, jb, "sweep.json")
+        if d:
+            diffs.append(d)
+        for s in seeds:
+            c = compare_pipeline(straight / scene.name / s, out / scene.name / s)
+            diffs += [f"{s}/{x}" for x in c["differences"]]
+            diffs += [f"{s}: {k} {v}" for k, v in checks[s].items() if k != "complete_at_kill" and v]
+        row = {"stage": "sweep", "kill": pt if isinstance(pt, str) else f"{pt:.2f} of the run",
+               "delay_s": round(delay, 3), "killed": killed,
+               "complete_at_kill": [f"{s}/{st}" for s in seeds for st in checks[s]["complete_at_kill"]],
+               "checks": checks, "identical": not diffs, "differences": diffs[:10],
+               "temp_files_left": sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp*"))}
+        rows.append(row)
+        print(f"[crash_resume] sweep kill {i} ({row['kill']}): killed={killed}, complete "
+              f"{len(row['complete_at_kill'])} stages; identical={row['identical']} {diffs[:2]}", file=sys.stderr,
+              flush=True)
     return rows
 
 
@@ -492,14 +634,20 @@ def _at_kill(r: dict) -> str:
         return f"{r['views_at_kill']}/{r['views']} views written"
     if r["stage"] == "pipeline":
         return f"complete: {','.join(r['complete_at_kill']) or '-'}; started: {','.join(r['started_at_kill']) or '-'}"
+    if r["stage"] == "sweep":
+        return f"{len(r['complete_at_kill'])} of {SWEEP_SEEDS * len(PIPE_ORDER)} stages complete"
+    if r["stage"] == "select":
+        return f"written: {','.join(r['written_at_kill']) or '-'}"
     return f"checkpoint step {r['checkpoint_step_at_kill']} (final {r['final_step']})"
 
 
 def _point(r: dict) -> str:
-    if r["stage"] == "pipeline" and r["kill"].startswith("after:"):
+    if r["stage"] in ("pipeline", "sweep") and r["kill"].startswith("after:"):
         return f"when the {r['kill'][6:]} marker appeared"
-    if r["stage"] == "pipeline":
+    if r["stage"] in ("pipeline", "sweep"):
         return f"{r['delay_s']} s in ({r['kill']})"
+    if r["stage"] == "select":
+        return f"{r['delay_s']} s in"
     if r["stage"] == "render":
         return f"{r['delay_s']} s after the 1st view"
     return f"{r['delay_s']} s after the 1st checkpoint"
@@ -511,6 +659,10 @@ def _compared(r: dict) -> str:
     if r["stage"] == "pipeline":
         ran = ",".join(s for s in PIPE_ORDER if r["rerun"].get(s) in ("ran", "resumed"))
         return f"{r['json_files']} JSON + {r['poses_files']} poses.txt; re-run ran {ran or '-'}"
+    if r["stage"] == "sweep":
+        return f"sweep.json + {SWEEP_SEEDS} pipelines' reports, selections, poses; stage markers"
+    if r["stage"] == "select":
+        return "selection.json, .csv, .png"
     return f"{r['tensors']} tensors"
 
 
@@ -532,12 +684,22 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _pipeline_scene(root: Path) -> Path:
+    """The pipeline's and the sweep's scene: 64 x 48, 12 training frames (made once under ``root``)."""
+    pscene = root / "pipeline_scene"
+    if not (pscene / "scene.json").is_file():
+        from fastunc.demo_scene import make_demo_scene
+
+        make_demo_scene(pscene, width=64, height=48, n_train=12, n_test=3, supersample=1)
+    return pscene
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--child", nargs=2, metavar=("STAGE", "CONFIG"), help=argparse.SUPPRESS)
     ap.add_argument("--resume", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--stages", default="fit,scr,finetune,render,pipeline",
-                    help="comma-separated: fit, scr, finetune, render, pipeline (default all)")
+    ap.add_argument("--stages", default=",".join(STAGE_NAMES),
+                    help=f"comma-separated: {', '.join(STAGE_NAMES)} (default all)")
     ap.add_argument("--kills", type=int, default=3, help="kill points per stage")
     ap.add_argument("--window", type=float, default=4.0, help="kill within this many s after the first checkpoint")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill delays")
@@ -566,20 +728,23 @@ def main(argv=None) -> int:
             rows += run_stage(st, scene, root, [rng.uniform(0.0, args.window) for _ in range(args.kills)])
         elif st == "render":
             rows += run_render(scene, root, [rng.uniform(0.0, 0.9) for _ in range(args.kills)])
+        elif st == "select":
+            # (its first half is Python's and torch's start-up: kills there find nothing written)
+            rows += run_select_kills(scene, root, [rng.uniform(0.5, 1.0) for _ in range(args.kills)])
+        elif st == "sweep":  # half between stages (right after a seed's marker), half at a random time
+            pts = [f"after:s{rng.randrange(SWEEP_SEEDS)}/{rng.choice(PIPE_ORDER)}" if i % 2 == 0
+                   else rng.uniform(0.0, 1.0) for i in range(args.kills)]
+            rows += run_sweep_kills(_pipeline_scene(root), root, pts)
         else:  # half between stages (right after a marker), half at a random time
             pts = [f"after:{rng.choice(PIPE_ORDER)}" if i % 2 == 0 else rng.uniform(0.0, 1.0)
                    for i in range(args.kills)]
-            pscene = root / "pipeline_scene"
-            if not (pscene / "scene.json").is_file():
-                from fastunc.demo_scene import make_demo_scene
-
-                make_demo_scene(pscene, width=64, height=48, n_train=12, n_test=3, supersample=1)
-            rows += run_pipeline_kills(pscene, root, pts, PIPE_SCRIPT)
+            rows += run_pipeline_kills(_pipeline_scene(root), root, pts, PIPE_SCRIPT)
     from fastunc.bench import machine_info
 
     report = {"machine": machine_info(), "seed": args.seed, "window_s": args.window, "scene": str(scene),
               "fit_config": FIT_TINY, "scr_config": SCR_TINY, "finetune_config": FT_TINY, "render_config": RENDER_TINY,
-              "pipeline_config": PIPE_SCRIPT, "stages": stages, "kills": args.kills, "rows": rows,
+              "pipeline_config": PIPE_SCRIPT, "select_args": SELECT_ARGS, "sweep_seeds": SWEEP_SEEDS,
+              "sweep_config": PIPE_TINY, "stages": stages, "kills": args.kills, "rows": rows,
               "all_identical": all(r["identical"] and not r["temp_files_left"] for r in rows)}
     path = Path(args.json or root / "crash_resume.json")
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -216,3 +216,16 @@ def test_cli(render_dir, fake_net, tmp_path, capsys):
     assert by_id["close"]["status"] == "scored" and res["config"]["z_min"] == 0.2
     assert main(["select", str(tmp_path / "nope"), "--scr", "scr"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_a_rerun_clears_the_temporary_files_a_killed_selection_left_and_only_those(render_dir, fake_net, tmp_path):
+    # a SIGKILL mid-write leaves .NAME.XXXX.tmp beside the selection's outputs; the next run removes its own
+    # (JSON, CSV, figure) and leaves any other file's alone (the folder may be the render folder)
+    out = tmp_path / "s.json"
+    mine = [tmp_path / f".s.{ext}.k1ll3d00.tmp" for ext in ("json", "csv", "png")]
+    other = tmp_path / ".summary.json.k1ll3d00.tmp"
+    for p in mine + [other]:
+        p.write_bytes(b"partial")
+    res = run_select(SelectConfig(str(render_dir), "scr", k=2, out=str(out)))
+    assert not any(p.exists() for p in mine) and other.is_file()
+    assert json.loads(out.read_text())["selected_frames"] == res["selected_frames"]

@@ -205,6 +205,12 @@ def test_sweep_cli_builds_scenes_x_seeds_and_writes_the_table(scene, tmp_path, m
     assert (cfg1.k, cfg1.fit["seed"], cfg1.fit["iters"]) == (2, 1, TINY["fit"]["iters"])  # flag, seed, file
     assert "| scene | E-SCRNet | 2 | 15.0 ± 5.0 |" in capsys.readouterr().out
     assert json.loads((out / "sweep.json").read_text())["scenes"]["scene"]["s1"][0]["summary"]["acc_5cm_5deg"] == 20.0
+    # a sweep killed while it rewrote its table left a temporary file: the next run removes it (and no other)
+    stale, other = out / ".sweep.json.k1ll3d00.tmp", out / ".notes.txt.k1ll3d00.tmp"
+    stale.write_bytes(b"partial")
+    other.write_bytes(b"not ours")
+    assert main(["sweep", str(scene), "--seeds", "2", "--out", str(out), "--config", str(cfg), "--engine", "serial"]) == 0
+    assert not stale.exists() and other.is_file()
 
 
 def test_sweep_cli_errors(scene, tmp_path, capsys):
