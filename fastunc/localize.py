@@ -72,7 +72,7 @@ def _query_json(rec: dict) -> dict:
 def expand_queries(entries: list[str]) -> list[tuple[str, Path]]:
     """``[("scene" | "image", path)]`` of the QUERY arguments: images, folders (a scene layout, else the
     images in it), globs. FileNotFoundError / ValueError name the argument."""
-    from .scene import detect_layout
+    from .scene_layouts import detect_layout
 
     def is_image(p: Path) -> bool:
         return p.suffix.lower() in IMAGE_SUFFIXES and ".depth." not in p.name

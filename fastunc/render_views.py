@@ -79,7 +79,8 @@ from .geometry import check_intrinsics, scale_intrinsics
 from .io import atomic_save_npz, atomic_write_json, atomic_write_png, atomic_write_text, read_json, remove_stale_temps
 from .poses import read_pose_matrix, read_matrix, read_poses
 from .progress import progress_bar
-from .scene import SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_HW, Frame, load_scene, read_rgb
+from .scene import SEVEN_SCENES_HW, Frame, load_scene, read_rgb
+from .scene_layouts import SEVEN_SCENES_DEPTH_K
 from .unerf import MarchConfig, render_image
 from .viz import colorize, hstack_panels
 

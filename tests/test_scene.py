@@ -11,9 +11,9 @@ import pytest
 
 from fastunc.demo_scene import demo_intrinsics, demo_trajectories, make_demo_room, render_view
 from fastunc.geometry import backproject, opencv_to_opengl, project, rotmat_to_quat
-from fastunc.scene import (SEVEN_SCENES_COLOR_K, SEVEN_SCENES_DEPTH_K, SEVEN_SCENES_DEPTH_TO_COLOR, Frame,
-                           detect_layout, downscale_frame, load_scene, register_depth_to_color, scene_bounds,
-                           split_names)
+from fastunc.scene import (SEVEN_SCENES_COLOR_K, Frame, downscale_frame, load_scene,
+                           register_depth_to_color, scene_bounds, split_names)
+from fastunc.scene_layouts import SEVEN_SCENES_DEPTH_K, detect_layout
 
 REDKITCHEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
 W, H = 32, 24
