@@ -303,7 +303,8 @@ def run_candidates(run_dir, cfg: CandidateConfig, out=None) -> tuple[CandidateSe
     Returns:
         ``(candidate set, path written)``.
     """
-    from .fit import load_run, train_cameras
+    from .fit import load_run
+    from .frame_corrections import train_cameras
 
     cfg.validate()
     model, grid, fcfg, ck = load_run(run_dir)

@@ -10,10 +10,10 @@ Next to the raw PSNR (the headline) ``psnr_affine`` is the PSNR after a per-imag
 the render to the ground truth (:func:`fastunc.metrics.affine_psnr`): the gap between the two is what
 exposure and white balance cost, the rest is geometry and detail.  A fit with per-frame colour transforms
 (``appearance = "affine"``) renders each held-out frame with the mean transform of its nearest training
-cameras (``appearance = "nearest"``, the default: :func:`fastunc.fit.nearest_appearance`, from the pose
+cameras (``appearance = "nearest"``, the default: :func:`fastunc.frame_corrections.nearest_appearance`, from the pose
 alone) and reports ``psnr_neutral``, the identity transform's, beside it (``appearance = "neutral"``
 makes that the headline); ``psnr_affine`` does not depend on the choice.  A fit that refined its cameras is rendered
-at each held-out pose moved into the field's world (:func:`fastunc.fit.transfer_to_world`).
+at each held-out pose moved into the field's world (:func:`fastunc.frame_corrections.transfer_to_world`).
 
 With ``align_steps`` > 0 the held-out cameras are then also *aligned* to the frozen field (:func:`align_poses`,
 BARF's test-time photometric pose optimisation): each frame's pose and an affine colour transform of its own
@@ -41,8 +41,8 @@ import numpy as np
 
 import torch
 
-from .fit import (FrameColorAffine, FramePoseCorrection, RayData, load_run, nearest_appearance, preview_panel,
-                  train_cameras, transfer_to_world)
+from .fit import RayData, load_run, preview_panel
+from .frame_corrections import FrameColorAffine, FramePoseCorrection, nearest_appearance, train_cameras, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
 from .geometry import color_agreement
 from .metrics import affine_psnr, ause, psnr, spearman
@@ -132,9 +132,9 @@ def align_poses(model, grid, fcfg, frames, c2w_M44: np.ndarray, *, steps: int, r
                 lr: float = 1e-3, seed: int = 0, progress: bool = True) -> tuple[np.ndarray, dict]:
     """Align held-out cameras to a frozen field by their images (test-time photometric pose optimisation).
 
-    Each frame ``m`` gets an SE(3) correction (:class:`fastunc.fit.FramePoseCorrection`, uncentred: rotation
+    Each frame ``m`` gets an SE(3) correction (:class:`fastunc.frame_corrections.FramePoseCorrection`, uncentred: rotation
     about the camera centre, world translation) and an affine colour transform
-    (:class:`fastunc.fit.FrameColorAffine`, uncentred, so exposure does not pull the pose); both are fitted by
+    (:class:`fastunc.frame_corrections.FrameColorAffine`, uncentred, so exposure does not pull the pose); both are fitted by
     Adam to the squared colour error of random rays over all frames (``rays`` per step, marched as a render:
     ``render_step``, no depth guide), the poses at ``lr`` and the colours at ten times it, cosine-decayed to a
     tenth.  The field, its occupancy grid and the fit's own cameras do not change.
@@ -316,7 +316,7 @@ def _outputs(cfg: EvalConfig) -> tuple[Path, Path, Path]:
 
 def _coloured(rgb: np.ndarray, app, i: int) -> np.ndarray:
     """Render colour [H, W, 3] of held-out frame ``i`` in its nearest training cameras' appearance (``app``, from
-    :func:`fastunc.fit.nearest_appearance`; ``None`` = neutral: unchanged)."""
+    :func:`fastunc.frame_corrections.nearest_appearance`; ``None`` = neutral: unchanged)."""
     return rgb if app is None else rgb @ app[0][i].T + app[1][i]
 
 

@@ -47,7 +47,7 @@ field has them (the reverse move) and written as they are.
 Colour.  A fit with per-frame colour transforms (``appearance = "affine"``) renders the neutral colour
 by default (``appearance = "neutral"``: the field itself; what the pipeline's views are measured with);
 ``appearance = "nearest"`` colours each view by the mean transform of its nearest training cameras
-(:func:`fastunc.fit.nearest_appearance`): the exposure and white balance the capture had there.  Only
+(:func:`fastunc.frame_corrections.nearest_appearance`): the exposure and white balance the capture had there.  Only
 ``color.png`` changes; the colour variance is left as rendered (as in training).
 
 Resuming.  Each file is written atomically and a view's ``color.png`` last, so a view is complete
@@ -231,7 +231,8 @@ def _base_camera(cfg: RenderConfig, ck: dict, run: Path) -> tuple[np.ndarray, tu
 
 def _plan(cfg: RenderConfig):
     """Validate the inputs and list the views: ``(model, grid, fit config, checkpoint, views, source)``."""
-    from .fit import load_run, nearest_appearance, transfer_to_world
+    from .fit import load_run
+    from .frame_corrections import nearest_appearance, transfer_to_world
 
     cfg.validate()
     names = poses = None

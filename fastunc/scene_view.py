@@ -290,7 +290,7 @@ def _render_training(model, grid, fcfg, ck: dict, cfg: CloudConfig, progress: bo
 
     from .geometry import backproject, scale_intrinsics
     from .progress import progress_bar
-    from .fit import run_train_poses
+    from .frame_corrections import run_train_poses
     from .scene import evenly_spaced, load_scene
     from .unerf import render_image
 

@@ -243,7 +243,7 @@ def test_unseen_cells_stop_at_the_first_occupied_cell():
 def test_frame_colour_affine_starts_neutral_and_fits_an_exposure():
     """The transform starts at the identity (penalty 0), stays centred (mean identity over frames)
     and, optimised alone, recovers known per-frame gains/offsets that average to the identity."""
-    from fastunc.fit import FrameColorAffine
+    from fastunc.frame_corrections import FrameColorAffine
 
     g = torch.Generator().manual_seed(0)
     app = FrameColorAffine(3)
@@ -298,7 +298,7 @@ def test_nearest_appearance_is_the_mean_transform_of_the_nearest_training_camera
     """Known per-frame transforms put in a run's checkpoint: a camera at a training pose gets that frame's
     (centred) transform with n = 1, the mean of its n nearest by centre distance + axis angle / 100 (m per
     degree, brute force here) otherwise; a fit without appearance gives None; bad arguments are errors."""
-    from fastunc.fit import FrameColorAffine, nearest_appearance, train_cameras
+    from fastunc.frame_corrections import FrameColorAffine, nearest_appearance, train_cameras
 
     out = tmp_path / "run"
     fit(tiny_cfg(tiny_scene, out, iters=2, appearance="affine"), progress=False)
@@ -368,7 +368,7 @@ def test_eval_colours_held_out_frames_by_their_nearest_training_cameras(tmp_path
 def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
     import cv2
 
-    from fastunc.fit import so3_exp
+    from fastunc.frame_corrections import so3_exp
 
     g = torch.Generator().manual_seed(0)
     w = torch.cat([torch.randn(20, 3, generator=g, dtype=torch.float64),
@@ -383,7 +383,8 @@ def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
 
 
 def test_pose_correction_is_centred_and_matches_its_refined_poses(tiny_scene):
-    from fastunc.fit import FramePoseCorrection, RayData
+    from fastunc.fit import RayData
+    from fastunc.frame_corrections import FramePoseCorrection
 
     data = RayData(load_scene(tiny_scene, split="train").frames)
     pc = FramePoseCorrection(len(data.names))
@@ -426,7 +427,7 @@ def test_fit_with_pose_refinement_resumes_and_writes_refined_poses(tiny_scene, t
     names, c2w = read_poses(a / "poses_refined.txt")
     assert names == ca["train_frames"] and c2w.shape == (16, 4, 4)
     # what candidates and the viewer use: the refined cameras of any subset, in the order asked
-    from fastunc.fit import run_train_poses
+    from fastunc.frame_corrections import run_train_poses
 
     frames = {f.name: f.c2w for f in load_scene(tiny_scene, split="train").frames}
     sub = [names[7], names[2], names[11]]
@@ -516,7 +517,7 @@ def test_align_poses_moves_held_out_cameras_back_onto_a_consistent_field(tiny_sc
     """Held-out images rendered by the field itself at known poses (with an exposure of their own), the
     cameras started 1.5° and 3 cm off: the test-time alignment brings them back much closer, leaves the
     field as it was, and ``fastunc eval --align-steps`` reports the aligned scores beside the plain ones."""
-    from fastunc.fit import so3_exp
+    from fastunc.frame_corrections import so3_exp
     from fastunc.nerf_eval import align_poses
 
     out = tmp_path / "run"

@@ -229,7 +229,7 @@ def test_candidates_cli_on_a_run(tiny_run, tmp_path, capsys):
 
 def test_views_of_a_field_with_refined_cameras_are_posed_in_the_scenes_world(tiny_run, tmp_path):
     """A fit that moved its cameras renders candidates in its own world; pose.txt is the scene's."""
-    from fastunc.fit import FramePoseCorrection, run_train_poses
+    from fastunc.frame_corrections import FramePoseCorrection, run_train_poses
 
     run, scene = tiny_run
     moved = tmp_path / "run"
@@ -282,7 +282,7 @@ def test_nearest_appearance_colours_each_view_like_its_nearest_training_frames(r
     colour as the neutral render under the mean transform of its nearest training frames (at a training
     pose with n = 1 neighbour that is the frame's own); the uncertainty files are unchanged; a folder
     rendered with one appearance refuses the other; a folder from before the field existed is neutral."""
-    from fastunc.fit import FrameColorAffine
+    from fastunc.frame_corrections import FrameColorAffine
 
     run, scene = tiny_run
     out, pfile, frames, _ = rendered
@@ -299,7 +299,7 @@ def test_nearest_appearance_colours_each_view_like_its_nearest_training_frames(r
     training = write_poses(tmp_path / "train.txt", np.stack([f.c2w for f in frames]), [f.name for f in frames])
     neutral = render_views(RenderConfig(run=str(coloured), candidates=str(training), out=str(tmp_path / "n")),
                            progress=False)
-    monkeypatch.setattr("fastunc.fit.APPEARANCE_NEIGHBOURS", 1)  # one neighbour: a training pose gets its own frame's
+    monkeypatch.setattr("fastunc.frame_corrections.APPEARANCE_NEIGHBOURS", 1)  # one neighbour: a training pose gets its own frame's
     near = render_views(RenderConfig(run=str(coloured), candidates=str(training), out=str(tmp_path / "c"),
                                      appearance="nearest"), progress=False)
     assert json.loads((tmp_path / "c" / "render.json").read_text())["appearance"] == "nearest"
