@@ -120,10 +120,13 @@ def test_an_unwritable_output_folder_is_one_line_and_the_run_then_finishes(scene
     same_as(straight, out)
 
 
+@pytest.mark.parametrize("failing", [2, 1])
 def test_a_full_disk_at_a_checkpoint_keeps_the_last_one_and_resume_finishes(scene, config, straight, tmp_path,
-                                                                            capsys, monkeypatch):
+                                                                            capsys, monkeypatch, failing):
     # the disk fills while the second checkpoint (step 20) is being written: the data went into the temporary
-    # file, fsync fails with ENOSPC (as on a full tmpfs); the step-10 checkpoint stays, the temporary goes
+    # file, fsync fails with ENOSPC (as on a full tmpfs); the step-10 checkpoint stays, the temporary goes.
+    # failing = 1: the disk is full at the first checkpoint: there is none, and --resume (as the message says)
+    # starts the run over (measured on a real 600 kB tmpfs too: docs/BENCHMARKS.md)
     out = tmp_path / "fit"
     real_mkstemp, real_fsync = fastunc.io.tempfile.mkstemp, fastunc.io.os.fsync
     ckpt_fds, writes = set(), []
@@ -132,7 +135,7 @@ def test_a_full_disk_at_a_checkpoint_keeps_the_last_one_and_resume_finishes(scen
         fd, name = real_mkstemp(*a, prefix=prefix, **k)
         if prefix.startswith(".checkpoint.pt."):
             writes.append(name)
-            if len(writes) == 2:
+            if len(writes) == failing:
                 ckpt_fds.add(fd)
         return fd, name
 
@@ -146,8 +149,11 @@ def test_a_full_disk_at_a_checkpoint_keeps_the_last_one_and_resume_finishes(scen
         m.setattr(fastunc.io.os, "fsync", fsync)
         assert fit_cli(scene, config, out) == 1
     one_error_line(capsys, str(out / "checkpoint.pt"), "no space left on device")
-    assert len(writes) == 2 and not os.path.exists(writes[1]) and no_temp_files(out)
-    assert torch.load(out / "checkpoint.pt", weights_only=False)["iteration"] == 10  # the last good one
+    assert len(writes) == failing and not os.path.exists(writes[-1]) and no_temp_files(out)
+    if failing == 2:
+        assert torch.load(out / "checkpoint.pt", weights_only=False)["iteration"] == 10  # the last good one
+    else:
+        assert not (out / "checkpoint.pt").exists() and (out / "config.json").is_file()
     assert fit_cli(scene, config, out, "--resume") == 0
     same_as(straight, out)
 

@@ -435,6 +435,23 @@ def test_time_budget_stops_early_and_compresses_the_schedule(demo, tmp_path):
     assert [p["step"] for p in pts] == [0, ckpt["step"]]  # the curve ends where the net stopped
 
 
+def test_resume_before_the_first_checkpoint_starts_the_run_over(demo, tmp_path):
+    # a run stopped before its first checkpoint (a full disk, a kill) has only config.json: --resume, as the
+    # error message advises, trains it from step 0, to the weights a straight run ends with; a folder that is no
+    # run at all is still refused
+    cfg = TrainConfig(scene=str(demo), out=str(tmp_path / "s"), steps=4, seed=0, eval_split="", **TINY)
+    run_train(cfg)
+    run = tmp_path / "r"
+    with pytest.raises(FileNotFoundError, match="not an SCR run"):
+        run_train(replace(cfg, out=str(run), resume=True))
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    run_train(replace(cfg, out=str(run), resume=True))
+    a, b = (torch.load(d / "checkpoint.pt", weights_only=False) for d in (tmp_path / "s", run))
+    assert a["step"] == b["step"] == 4
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+
+
 def test_resume_keeps_the_batch_the_run_started_with(demo, tmp_path):
     run = tmp_path / "r"
     cfg = TrainConfig(scene=str(demo), out=str(run), steps=4, seed=0, eval_split="",
