@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Do RGB pose failures show in how subsets of a query's correspondences agree? (issue 38's levers)
 
-    python scripts/pose_agreement_levers.py NET SCENE [--queries 500] [--json PATH]
+    python scripts/pose_agreement_levers.py NET SCENE [--queries 500] [--field FIT] [--json PATH]
 
 For every test query of SCENE (evenly spaced, at the net's downscale) the net's confident 60 % of cells are
 solved with RANSAC-PnP as ``fastunc localize`` does (:func:`fastunc.pose_solvers.ransac_pnp`), and beside the
@@ -13,7 +13,10 @@ aleatoric uncertainty) these candidate levers are computed:
 * ``independent_halves``: a separate RANSAC on each image half of the confident cells;
 * ``all_vs_confident``: RANSAC on all cells against the confident cells' pose;
 * ``jackknife``: each image quadrant's inliers left out in turn, refined from the estimate: the largest move;
-* ``residual_px``: RMS reprojection residual of the inliers.
+* ``residual_px``: RMS reprojection residual of the inliers;
+* with ``--field FIT`` (the U-NeRF run the net's views came from), render-and-compare: the field renders the
+  estimate at 80 x 60 (moved into the field's world, coloured by its nearest training frames' transform) and
+  ``render_l1`` is the mean |render - query| over opaque pixels, ``render_ncc`` their grey-level correlation.
 
 Failure = not localized or over 5 cm / 5°. Each lever's failure-detection AUROC is rank-based (no calibration
 needed). ``ceiling``: a logistic model of all measures, fitted by 5-fold cross-validation *on the test queries
@@ -53,7 +56,37 @@ def _units(a, b) -> float:
     return max(float(t) / 0.05, float(r) / 5.0)
 
 
-def query_record(loc: Localizer, fr) -> dict:
+#: render-and-compare's image size (W, H)
+RENDER_WH = (80, 60)
+
+
+def render_measures(field, fr, c2w: np.ndarray) -> dict:
+    """``render_l1`` and ``render_ncc`` of the estimate ``c2w`` [4, 4] (scene world) of frame ``fr``;
+    ``field``: ``(model, grid, fit config, checkpoint)`` of :func:`fastunc.fit.load_run`."""
+    from fastunc.frame_corrections import nearest_appearance, transfer_to_world
+    from fastunc.unerf import render_image
+
+    model, grid, fcfg, ck = field
+    moved = transfer_to_world(fcfg, ck, c2w[None], "field")
+    app = nearest_appearance(fcfg, ck, c2w[None], "scene")
+    W, H = RENDER_WH
+    K = fr.K.copy()
+    K[0] *= W / fr.hw[1]
+    K[1] *= H / fr.hw[0]
+    out = render_image(model, grid, fcfg.march, K, c2w if moved is None else moved[0], H, W, backend=fcfg.backend)
+    rgb = out["rgb"] if app is None else np.clip(np.einsum("ij,hwj->hwi", app[0][0], out["rgb"]) + app[1][0], 0, 1)
+    q = cv2.resize(fr.rgb, (W, H), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    m = out["opacity"] > 0.5
+    if m.sum() < 10:
+        return {"render_l1": 1.0, "render_ncc": -1.0}
+    a = cv2.cvtColor(rgb.astype(np.float32), cv2.COLOR_RGB2GRAY)[m]
+    b = cv2.cvtColor(q, cv2.COLOR_RGB2GRAY)[m]
+    a, b = a - a.mean(), b - b.mean()
+    return {"render_l1": float(np.abs(rgb - q)[m].mean()),
+            "render_ncc": float((a * b).sum() / (np.sqrt((a * a).sum() * (b * b).sum()) + 1e-9))}
+
+
+def query_record(loc: Localizer, fr, field=None) -> dict:
     cfg = loc.cfg
     pnp = dict(reproj_px=cfg.reproj_px, iterations=cfg.iterations, confidence=cfg.confidence,
                min_inliers=cfg.min_inliers, seed=cfg.seed)
@@ -92,6 +125,8 @@ def query_record(loc: Localizer, fr) -> dict:
     q = (p2[:, 0] >= np.median(p2[:, 0])).astype(int) + 2 * (p2[:, 1] >= np.median(p2[:, 1]))
     rec["jackknife"] = max((_units(_refine(p3[q != k], p2[q != k], K, res.c2w), res.c2w)
                             for k in range(4) if (q != k).sum() >= 6), default=math.nan)
+    if field is not None:
+        rec.update(render_measures(field, fr, res.c2w))
     return rec
 
 
@@ -118,13 +153,23 @@ LEVERS = {"inliers (DSAC*/ACE)": ("inliers", 1), "covariance t68": ("t68_raw_m",
           "all_vs_confident": ("all_vs_confident", -1), "jackknife": ("jackknife", -1)}
 
 
+#: render-and-compare levers (with ``--field``): (record key, sign); NCC enters as it is, L1 as a log
+RENDER_LEVERS = {"render_l1": ("render_l1", -1), "render_ncc": ("render_ncc", 1)}
+
+
+def _percentiles(x: np.ndarray) -> list[float]:
+    return np.percentile(x, [10, 25, 50, 75, 90]).round(2).tolist() if len(x) else []
+
+
 def analyse(recs: list[dict]) -> dict:
+    """Each lever's AUROC and the cross-validated ceiling (needs failures and successes among ``recs``)."""
     ok = np.array([r["ok"] for r in recs])
     fail = np.array([not r["ok"] or r["t_err_m"] > 0.05 or r["r_err_deg"] > 5.0 for r in recs])
     feats = {}
-    for name, (key, sign) in LEVERS.items():
+    levers = {**LEVERS, **(RENDER_LEVERS if any("render_l1" in r for r in recs) else {})}
+    for name, (key, sign) in levers.items():
         v = np.array([r.get(key, math.nan) for r in recs], float)
-        feats[name] = sign * np.log(np.maximum(v, 1e-6))
+        feats[name] = sign * (v if key == "render_ncc" else np.log(np.maximum(v, 1e-6)))
     table = {name: auroc(fail, f) for name, f in feats.items()}
     X = np.stack(list(feats.values()), 1)
     m = ok & np.isfinite(X).all(1)
@@ -136,8 +181,8 @@ def analyse(recs: list[dict]) -> dict:
         score[f] = -(np.c_[Xm[f], np.ones(len(f))] @ w)
     t = np.array([r.get("t_err_m", math.inf) for r in recs]) * 100
     return {"n_queries": len(recs), "failures": int(fail.sum()), "not_localized": int((~ok).sum()),
-            "failure_t_err_cm_p10_25_50_75_90": np.percentile(t[fail & ok], [10, 25, 50, 75, 90]).round(2).tolist(),
-            "success_t_err_cm_p10_25_50_75_90": np.percentile(t[~fail], [10, 25, 50, 75, 90]).round(2).tolist(),
+            "failure_t_err_cm_p10_25_50_75_90": _percentiles(t[fail & ok]),
+            "success_t_err_cm_p10_25_50_75_90": _percentiles(t[~fail]),
             "auroc": table, "ceiling_cv_logistic_on_the_test_queries": auroc(fail[m], score)}
 
 
@@ -146,15 +191,23 @@ def main(argv=None) -> int:
     ap.add_argument("net", help="E-SCRNet run or pipeline folder")
     ap.add_argument("scene", help="scene whose test split are the queries")
     ap.add_argument("--queries", type=int, default=500)
+    ap.add_argument("--field", help="U-NeRF fit run: add the render-and-compare levers")
     ap.add_argument("--json", default="pose_agreement_levers.json")
     args = ap.parse_args(argv)
     from fastunc.bench import machine_info
 
+    field = None
+    if args.field:
+        from fastunc.fit import load_run
+        from fastunc.kernels.runtime import init_taichi
+
+        init_taichi()
+        field = load_run(args.field)
     loc = Localizer.load(args.net, calibrate=False)
     frames = load_spaced(args.scene, "test", args.queries, downscale=int(loc.ckpt["train_config"]["downscale"]))
     t0 = time.perf_counter()
-    recs = [query_record(loc, fr) for fr in frames]
-    out = {"machine": machine_info(), "net": str(loc.net_dir), "scene": args.scene, **analyse(recs),
+    recs = [query_record(loc, fr, field) for fr in frames]
+    out = {"machine": machine_info(), "net": str(loc.net_dir), "scene": args.scene, "field": args.field, **analyse(recs),
            "seconds": time.perf_counter() - t0, "records": recs}
     Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
     print("| lever | failure-detection AUROC |\n|---|---:|")
