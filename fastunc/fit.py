@@ -500,16 +500,14 @@ def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextli
     start_it = 0
     history: list[dict] = []
     train_seconds = 0.0
-    if resume and not ck_path.is_file():
-        if not (out / CONFIG).is_file():
-            raise FileNotFoundError(f"{out}: --resume given but this is no fit run (no {CONFIG}, no {CHECKPOINT})")
-        # the run stopped before its first checkpoint (a full disk, a kill): continuing it is starting it
-        log.warning("%s: no %s yet (the run stopped before its first): starting from step 0", out, CHECKPOINT)
-        resume = False
-        remove_stale_temps(out)
     if resume:
-        for p in remove_stale_temps(out):  # a write the kill interrupted (the checkpoint it replaced is intact)
-            log.info("removed %s, left by an interrupted write", p.name)
+        if not ck_path.is_file() and not (out / CONFIG).is_file():
+            raise FileNotFoundError(f"{out}: --resume given but this is no fit run (no {CONFIG}, no {CHECKPOINT})")
+        remove_stale_temps(out)  # a write the kill interrupted (a checkpoint it replaced is intact)
+        if not ck_path.is_file():  # stopped before its first checkpoint (a full disk, a kill): continuing is starting
+            log.warning("%s: no %s yet (the run stopped before its first): starting from step 0", out, CHECKPOINT)
+            resume = False
+    if resume:
         model, grid, saved_cfg, ck = load_run(out)
         if saved_cfg.iters != cfg.iters:
             log.info("resuming with iters=%d (was %d)", cfg.iters, saved_cfg.iters)

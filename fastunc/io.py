@@ -16,11 +16,14 @@ import errno
 import glob
 import io
 import json
+import logging
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 __all__ = ["OutputError", "describe_os_error", "make_dirs", "remove_stale_temps", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
            "atomic_save_npz", "atomic_write_png", "read_json", "read_torch"]
@@ -109,13 +112,14 @@ def remove_stale_temps(folder, names=None) -> list[Path]:
     """Remove the temporary files an interrupted :func:`atomic_write_bytes` left in ``folder`` (a SIGKILL
     mid-write cannot clean up): ``.NAME.XXXXXXXX.tmp`` beside each ``NAME``; with ``names``, only those of these
     file names (a command that writes into a folder it shares, e.g. ``fastunc select`` into the render folder).
-    Call it when a stage resumes into its own folder, before it writes; returns what was removed."""
+    Call it when a stage resumes into its own folder, before it writes; logs and returns what was removed."""
     removed = []
     patterns = [".*.tmp"] if names is None else [f".{glob.escape(n)}.*.tmp" for n in names]
     for p in (q for pat in patterns for q in Path(folder).glob(pat)):
         if p.is_file():
             p.unlink(missing_ok=True)
             removed.append(p)
+            log.info("removed %s, left by an interrupted write", p)
     return removed
 
 

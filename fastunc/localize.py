@@ -212,8 +212,7 @@ def _unique_names(recs: list[dict]) -> None:
 
 
 def _write_outputs(out: Path, cfg: LocalizeConfig, loc: Localizer, recs: list[dict], overlap: list[str]) -> dict:
-    for t in remove_stale_temps(out) if out.is_dir() else []:  # an earlier run killed mid-write
-        log.info("removed %s, left by an interrupted write", t)
+    remove_stale_temps(out)  # an earlier run killed mid-write
     gt = [r for r in recs if r["c2w_gt"] is not None]
     ok = [r for r in recs if r["ok"]]
     summary = {"n_queries": len(recs), "n_localized": len(ok), "n_with_ground_truth": len(gt),

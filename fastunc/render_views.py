@@ -376,8 +376,7 @@ def render_views(cfg: RenderConfig, progress: bool = True) -> dict:
     if cfg.force:
         _remove_stale(out, len(views))
     for d in (out, fdir, pdir):  # writes a kill cut short (a re-run continues with the views that are complete)
-        for p in remove_stale_temps(d):
-            log.info("removed %s, left by an interrupted write", p)
+        remove_stale_temps(d)
     atomic_write_json(out / MANIFEST, {**manifest, "views": [v.pose_id for v in views]})
     atomic_write_text(out / "camera-intrinsics.txt", _matrix_text(views[0].K))
     from .kernels.runtime import init_taichi

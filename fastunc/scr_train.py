@@ -335,16 +335,14 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
     run = Path(cfg.out)
     ckpt_file = run / "checkpoint.pt"
     resume_ckpt = None
-    if cfg.resume and not ckpt_file.exists():
-        if not (run / "config.json").is_file():
+    if cfg.resume:
+        if not ckpt_file.exists() and not (run / "config.json").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint in {run} (and no config.json: not an SCR run)")
-        # the run stopped before its first checkpoint (a full disk, a kill): continuing it is starting it
-        log.warning("%s: no checkpoint yet (the run stopped before its first): starting from step 0", run)
-        remove_stale_temps(run)
-    elif cfg.resume:
-        for p in remove_stale_temps(run):  # a write the kill interrupted (the checkpoint it replaced is intact)
-            log.info("removed %s, left by an interrupted write", p.name)
-        _, resume_ckpt = load_checkpoint(ckpt_file)
+        remove_stale_temps(run)  # a write the kill interrupted (a checkpoint it replaced is intact)
+        if ckpt_file.exists():
+            _, resume_ckpt = load_checkpoint(ckpt_file)
+        else:  # stopped before its first checkpoint (a full disk, a kill): continuing it is starting it
+            log.warning("%s: no checkpoint yet (the run stopped before its first): starting from step 0", run)
     init_net, init_ckpt = (None, None)
     if cfg.init and resume_ckpt is None:
         init_net, init_ckpt = load_checkpoint(cfg.init)

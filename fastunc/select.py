@@ -245,8 +245,8 @@ def run_select(cfg: SelectConfig) -> dict:
                          "this is an L1 SCRNet")
     tc = ckpt["train_config"]
     out = cfg.out_path()
-    for t in remove_stale_temps(out.parent, [out.name, out.with_suffix(".csv").name, out.with_suffix(".png").name]):
-        log.info("removed %s, left by an interrupted write", t)  # a killed earlier run of this selection
+    # a killed earlier run of this selection (the folder may be the render folder: only its own files)
+    remove_stale_temps(out.parent, [out.name, out.with_suffix(".csv").name, out.with_suffix(".png").name])
 
     views = []
     for r in rows:

@@ -54,7 +54,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import logging
 import math
 import shutil
 import sys
@@ -69,8 +68,6 @@ from .io import atomic_write_json, read_json, remove_stale_temps
 __all__ = ["PipelineConfig", "STAGES", "OUTPUTS", "SECTIONS", "NETS", "STAGE_FUNCS", "DEMO_SETTINGS", "stage_configs",
            "prepare_run", "run_stage", "marker_path", "read_marker", "ensure_demo_scene", "file_config", "cli_settings",
            "say"]
-
-log = logging.getLogger(__name__)
 
 #: Stage name -> the stages whose outputs it reads, in running order.
 STAGES: dict[str, tuple[str, ...]] = {
@@ -354,8 +351,7 @@ def _remove_stale_temps(run: Path, stage: str) -> None:
         p = run / name
         folders += [p, *(q for q in p.rglob("*") if q.is_dir())] if p.is_dir() else [p.parent]
     for d in folders:
-        for t in remove_stale_temps(d):
-            log.info("removed %s, left by an interrupted write", t)
+        remove_stale_temps(d)
 
 
 #: Stage name -> function, looked up when the stage runs (tests replace entries).

@@ -398,8 +398,7 @@ class Sweep:
         self.configs = {(name, seed): base.merged({"scene": str(scene), "out": str(self.out / name / f"s{seed}"),
                                                    **seed_settings(seed)}).validate()
                         for name, scene in scenes.items() for seed in range(seeds)}
-        for t in remove_stale_temps(self.out, ("sweep.json", "sweep.md")):  # a killed sweep's table write
-            log.info("removed %s, left by an interrupted write", t)
+        remove_stale_temps(self.out, ("sweep.json", "sweep.md"))  # a killed sweep's table write
 
     def units(self, redo: tuple[str, ...] = ()) -> list[Unit]:
         units = [Unit("demo/scene", demo_scene_unit, (str(self.out / "demo"), _say), memory_gb=MEMORY_GB["scene"])] \

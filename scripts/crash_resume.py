@@ -97,10 +97,12 @@ def _start(stage: str, cfg_path: Path, resume: bool) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True)
 
 
-def _finish(p: subprocess.Popen, what: str) -> None:
+def _finish(p: subprocess.Popen, what: str) -> str:
+    """Wait for a child; its stderr (RuntimeError with its tail if it failed)."""
     _, err = p.communicate()
     if p.returncode != 0:
         raise RuntimeError(f"{what} failed (exit {p.returncode}):\n{err[-2000:]}")
+    return err
 
 
 #: The finetuning (``fastunc scr train --init``) of the scr stage's uninterrupted net, under the plateau rule with
@@ -382,21 +384,21 @@ def _stage_checks(done: dict[str, int], after: dict[str, int], ev: dict[str, str
             "markers_missing_after": [s for s in PIPE_ORDER if s not in after]}
 
 
+def _json_difference(a: Path, b: Path, rel: str, volatile: tuple[str, ...]) -> str | None:
+    """The first difference of the JSON file ``rel`` of two output folders, without the ``volatile`` keys and each
+    folder's own path replaced (``"REL: missing"`` when only ``a`` has it); None when they match."""
+    if not (b / rel).is_file():
+        return f"{rel}: missing"
+    ja, jb = (_json_strip(json.loads((d / rel).read_text()), volatile, {str(d): "RUN"}) for d in (a, b))
+    return _first_difference(ja, jb, rel)
+
+
 def compare_pipeline(a: Path, b: Path) -> dict:
     """report.json and each net's localize/NET/report.json and queries.json (without :data:`REPORT_VOLATILE`,
     run paths replaced), every net's localized poses.txt byte for byte and the selection."""
-    diffs = []
     jsons = ["report.json", "select/selection.json"] + sorted(
         str(p.relative_to(a)) for p in (a / "localize").glob("*/*.json"))
-    for rel in jsons:
-        if not (b / rel).is_file():
-            diffs.append(f"{rel}: missing")
-            continue
-        ra = _json_strip(json.loads((a / rel).read_text()), REPORT_VOLATILE, {str(a): "RUN"})
-        rb = _json_strip(json.loads((b / rel).read_text()), REPORT_VOLATILE, {str(b): "RUN"})
-        d = _first_difference(ra, rb, rel)
-        if d:
-            diffs.append(d)
+    diffs = [d for d in (_json_difference(a, b, rel, REPORT_VOLATILE) for rel in jsons) if d]
     poses = sorted(p.relative_to(a) for p in (a / "localize").rglob("poses.txt"))
     for p in poses:
         if not (b / p).is_file() or (a / p).read_bytes() != (b / p).read_bytes():
@@ -485,10 +487,7 @@ def run_pipeline_kills(scene: Path, root: Path, points: list, config: dict | Non
         done = _markers(run)
         started = sorted(p.name[:-len(".started.json")] for p in (run / "stages").glob("*.started.json")) \
             if (run / "stages").is_dir() else []
-        r = _start("cli", ccfg, resume=False)
-        _, err = r.communicate()
-        if r.returncode != 0:
-            raise RuntimeError(f"pipeline re-run after a kill failed (exit {r.returncode}):\n{err[-2000:]}")
+        err = _finish(_start("cli", ccfg, resume=False), "pipeline re-run after a kill")
         ev = {st: what for (tag, st), what in _stage_events(err).items() if tag == "pipeline"}
         checks = _stage_checks(done, _markers(run), ev)
         row = {"stage": "pipeline", "kill": pt if isinstance(pt, str) else f"{pt:.2f} of the run",
@@ -533,18 +532,14 @@ def select_setup(scene: Path, root: Path) -> tuple[Path, Path]:
 def compare_select(a: Path, b: Path) -> dict:
     """Two select outputs: selection.json without :data:`SELECT_VOLATILE` (output paths replaced), the CSV and
     the figure byte for byte."""
-    diffs = []
-    ja, jb = (_json_strip(json.loads((d / "selection.json").read_text()), SELECT_VOLATILE, {str(d): "OUT"})
-              for d in (a, b))
-    d = _first_difference(ja, jb, "selection.json")
-    if d:
-        diffs.append(d)
+    diffs = [d for d in [_json_difference(a, b, "selection.json", SELECT_VOLATILE)] if d]
     for name in ("selection.csv", "selection.png"):
         if (a / name).is_file() != (b / name).is_file():
             diffs.append(f"{name}: only in {'straight' if (a / name).is_file() else 'resumed'}")
         elif (a / name).is_file() and (a / name).read_bytes() != (b / name).read_bytes():
             diffs.append(f"{name}: differs")
-    return {"identical": not diffs, "differences": diffs[:10], "selected": len(jb["selected_frames"])}
+    selected = json.loads((b / "selection.json").read_text())["selected_frames"]
+    return {"identical": not diffs, "differences": diffs[:10], "selected": len(selected)}
 
 
 def run_select_kills(scene: Path, root: Path, fractions: list[float]) -> list[dict]:
@@ -600,19 +595,10 @@ def run_sweep_kills(scene: Path, root: Path, points: list) -> list[dict]:
             ready, delay = (lambda: True), pt * total
         killed, _ = _wait_kill(_start("cli", ccfg, resume=False), ready, delay)
         done = {s: _markers(out / scene.name / s) for s in seeds}
-        r = _start("cli", ccfg, resume=False)
-        _, err = r.communicate()
-        if r.returncode != 0:
-            raise RuntimeError(f"sweep re-run after a kill failed (exit {r.returncode}):\n{err[-2000:]}")
-        ev = _stage_events(err)
+        ev = _stage_events(_finish(_start("cli", ccfg, resume=False), "sweep re-run after a kill"))
         checks = {s: _stage_checks(done[s], _markers(out / scene.name / s),
                                    {st: w for (tag, st), w in ev.items() if tag == f"{scene.name}/{s}"}) for s in seeds}
-        diffs = []
-        ja, jb = (_json_strip(json.loads((d / "sweep.json").read_text()), REPORT_VOLATILE, {str(d): "OUT"})
-                  for d in (straight, out))
-        d = _first_difference(ja, jb, "sweep.json")
-        if d:
-            diffs.append(d)
+        diffs = [d for d in [_json_difference(straight, out, "sweep.json", REPORT_VOLATILE)] if d]
         for s in seeds:
             c = compare_pipeline(straight / scene.name / s, out / scene.name / s)
             diffs += [f"{s}/{x}" for x in c["differences"]]

@@ -34,6 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fastunc import metrics
 from fastunc.geometry import invert_pose, pose_errors
 from fastunc.localizer import Localizer
 from fastunc.pose_calibration import raw_measures
@@ -132,9 +133,7 @@ def query_record(loc: Localizer, fr, field=None) -> dict:
 
 def auroc(fail: np.ndarray, confidence: np.ndarray) -> float:
     """Failure-detection AUROC of a score (higher = more confident; NaN = least confident)."""
-    s = -np.where(np.isfinite(confidence), confidence, -np.inf)
-    pos, neg = s[fail], s[~fail]
-    return float((pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean())
+    return metrics.auroc(np.where(np.isfinite(confidence), -confidence, np.inf), fail)
 
 
 def _logistic(X, y, l2=1e-2, iters=50):
