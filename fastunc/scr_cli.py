@@ -22,14 +22,14 @@ def _train_cmd(args: argparse.Namespace) -> int:
         scene=args.scene, out=args.out, split=args.split, every=args.every, downscale=args.downscale,
         extra=args.extra or [], loss=args.loss, lam=args.lam, steps=args.steps,
         restart=(0.0 if args.init else d.restart) if args.restart is None else args.restart, restarts=args.restarts,
-        minutes=args.minutes, batch_size=args.batch_size, lr=args.lr, width=args.width, init=args.init or "",
+        minutes=args.minutes, batch_size=args.batch_size, batch_images=args.batch_images, lr=args.lr, width=args.width, init=args.init or "",
         resume=args.resume, seed=args.seed, threads=args.threads,
         max_color_var=args.max_color_var, max_depth_var=args.max_depth_var, min_opacity=args.min_opacity,
         view_geometry=args.view_geometry, real_fraction=args.real_fraction, l1_warmup=args.l1_warmup,
         view_color_tol=args.view_color_tol, view_color_frames=args.view_color_frames,
         eval_split=args.eval_split, eval_every=args.eval_every, compile=args.compile, precision=args.precision,
         aug_rotation_deg=args.aug_rotation_deg, aug_scale=args.aug_scale, aug_shift=args.aug_shift,
-        crop=args.crop, stop=args.stop, val_frames=args.val_frames,
+        crop=args.crop, stop=args.stop, val_frames=args.val_frames, freeze=args.freeze,
     )
     run_train(cfg, curve_point=learning_curve_point)
     return 0
@@ -75,7 +75,9 @@ def register_cli(subparsers) -> None:
                         "frames that --every leaves out (default %(default)s; 0: none, the cap runs)")
     t.add_argument("--minutes", type=float, default=d.minutes, help="wall-clock budget (0: none)")
     t.add_argument("--batch-size", type=int, default=d.batch_size,
-                   help="images (or crops) a step (default 0: auto, 8 whole images' pixels: 32 with --crop 0.5)")
+                   help="images (or crops) a step (default 0: auto, --batch-images whole images' pixels: 32 with --crop 0.5)")
+    t.add_argument("--batch-images", type=float, default=d.batch_images,
+                   help="the auto batch: whole images' worth of pixels a step (default %(default)s)")
     t.add_argument("--lr", type=float, default=d.lr)
     t.add_argument("--width", type=int, default=d.width)
     t.add_argument("--init", metavar="CKPT", help="finetune from this run/checkpoint")
@@ -88,6 +90,8 @@ def register_cli(subparsers) -> None:
                    help="scale drawn log-uniformly in [1/s, s] (default %(default)s)")
     t.add_argument("--aug-shift", type=float, default=d.aug_shift,
                    help="max translation, fraction of the image size (default %(default)s)")
+    t.add_argument("--freeze", type=int, default=d.freeze, metavar="N",
+                   help="keep the first N convolutions' weights fixed (a finetuning lever; default 0: all train)")
     t.add_argument("--crop", type=float, default=d.crop,
                    help="train on random crops of this fraction of the image side (1: whole images; default 0: auto, "
                    "windows about 160 px wide)")

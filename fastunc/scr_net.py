@@ -159,6 +159,15 @@ class SCRNet(nn.Module):
         ys, xs = np.meshgrid(np.arange(h) * s + s // 2 + 0.5, np.arange(w) * s + s // 2 + 0.5, indexing="ij")
         return np.stack([xs, ys], axis=-1)
 
+    def freeze(self, n: int) -> None:
+        """Fix the weights and biases of the first ``n`` convolutions (input side; 0 = none): autograd then
+        computes no gradient below the first trainable layer, which is what a frozen stem saves."""
+        convs = [m for m in self.features if isinstance(m, nn.Conv2d)]
+        if not 0 <= n <= len(convs):
+            raise ValueError(f"freeze: expected 0..{len(convs)} convolutions, got {n}")
+        for m in convs[:n]:
+            m.requires_grad_(False)
+
     def config_dict(self) -> dict:
         d = asdict(self.cfg)
         d["dilations"] = list(d["dilations"])

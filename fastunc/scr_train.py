@@ -79,7 +79,8 @@ class TrainConfig:
     restarts: int | None = None  # how many such warm restarts follow the first cycle (each restart × steps
     # steps); None = auto (resolve_restarts): 1, or SPARSE_RESTARTS with fewer than SPARSE_FRAMES real frames
     minutes: float = 0.0  # wall-clock budget; > 0 stops early and compresses the LR schedule (each cycle in proportion)
-    batch_size: int = 0  # images (or crops) per step; 0 = auto: round(8 / crop²), 8 whole images' pixels a step
+    batch_size: int = 0  # images (or crops) per step; 0 = auto: round(batch_images / crop²)
+    batch_images: float = 8.0  # the auto batch_size: whole images' worth of pixels a step (8: 32 crops of half the side)
     lr: float = 1e-3  # peak Adam learning rate (1-cycle: warm-up 5 %, cosine decay to 1 %)
     weight_decay: float = 0.0  # Adam weight decay
     width: int = 32  # net width (see NetConfig)
@@ -103,6 +104,8 @@ class TrainConfig:
     # from every one of the view's nearest real frames that sees the surface, or that none of them sees, are ignored
     view_color_frames: int = 4  # with view_color_tol: the real frames checked per view (nearest camera first)
     real_fraction: float = 0.5  # with rendered views: share of each batch drawn from the real frames (0 = uniform)
+    freeze: int = 0  # the net's first N convolutions keep their weights (0 = all train): a finetuning lever, the
+    # backward pass then stops at the first trainable layer (SCRNet.freeze)
     l1_warmup: float = 0.3  # evidential head: fraction of the steps trained with the L1 loss on γ first (the NIG
     # loss alone shrinks the gradients of far-off pixels: demo, 500 steps, median 141.7 cm without, 20.6 cm with)
     stop: str = "cap"  # "cap": the whole schedule that steps/restart/restarts set, cosine cycles; "plateau": each LR
@@ -143,7 +146,7 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.restarts is not None and int(self.restarts) < 0:
             raise ValueError(f"restarts: must be >= 0 or None (auto), got {self.restarts}")
-        for name in ("downscale", "eval_every", "threads", "batch_size", "val_frames"):
+        for name in ("downscale", "eval_every", "threads", "batch_size", "val_frames", "freeze"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.restart < 0:
@@ -151,6 +154,8 @@ class TrainConfig:
         for name in ("real_fraction", "l1_warmup", "val_tol", "val_anneal"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
+        if not self.batch_images > 0:
+            raise ValueError(f"batch_images: must be > 0, got {self.batch_images}")
         if self.aug_scale < 1.0:
             raise ValueError(f"aug_scale: must be >= 1, got {self.aug_scale}")
         if not 0.0 <= self.aug_shift < 1.0:
@@ -170,6 +175,11 @@ def _coord_spread(views: list[ViewTargets]) -> float:
     if len(pts) == 0:
         raise ValueError("no valid target coordinates in the training views (all depth invalid?)")
     return float(max(np.sqrt(np.mean(pts.astype(np.float64) ** 2)), 1e-3))
+
+
+def trainable(net: SCRNet) -> list[torch.nn.Parameter]:
+    """The parameters the optimiser updates (all but those :meth:`SCRNet.freeze` fixed)."""
+    return [p for p in net.parameters() if p.requires_grad]
 
 
 def _eval_frames(cfg: TrainConfig) -> list:
@@ -257,19 +267,18 @@ def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
 
 #: ``crop = 0`` (auto): training windows about this many pixels wide.
 AUTO_CROP_PX = 160
-#: ``batch_size = 0`` (auto): a step sees this many whole images' worth of pixels.
-AUTO_BATCH_IMAGES = 8
 
 
-def resolve_batch(cfg: TrainConfig, width: int, images: int = AUTO_BATCH_IMAGES) -> TrainConfig:
+def resolve_batch(cfg: TrainConfig, width: int, images: float | None = None) -> TrainConfig:
     """``cfg`` with ``crop`` and ``batch_size`` resolved for training images ``width`` pixels wide.
 
     ``crop = 0``: ``min(1, AUTO_CROP_PX / width)`` (0.5 for 320-px images, 1 for the 160-px demo);
-    ``batch_size = 0``: ``round(images / crop²)`` (with the default 8: 32 crops of half the side, or 8
-    whole images — the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
+    ``batch_size = 0``: ``round(images / crop²)``, ``images`` = ``cfg.batch_images`` unless given (with the
+    default 8: 32 crops of half the side, or 8 whole images — the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
     whole images in the same 30 minutes (docs/RESULTS.md, "E-SCRNet in 30 minutes").
     """
     crop = cfg.crop or min(1.0, AUTO_CROP_PX / float(width))
+    images = cfg.batch_images if images is None else images
     batch = cfg.batch_size or max(1, int(round(images / crop**2)))
     return dataclasses.replace(cfg, crop=crop, batch_size=batch)
 
@@ -397,10 +406,14 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
         coord_scale = _coord_spread(views)
         net = SCRNet(NetConfig(head=head, width=cfg.width, head_width=cfg.head_width, coord_scale=coord_scale))
     net = net.to(memory_format=torch.channels_last).train()
+    if cfg.freeze:
+        net.freeze(cfg.freeze)
+        log.info("frozen: the first %d convolutions (%d of %d parameters train)", cfg.freeze,
+                 sum(p.numel() for p in trainable(net)), sum(p.numel() for p in net.parameters()))
     precision = resolve_precision(cfg.precision)
     fwd = torch.compile(net) if cfg.compile else net
     log.info("precision %s%s", precision, ", torch.compile" if cfg.compile else "")
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam(trainable(net), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     lengths = cycles(cfg)
     total = sum(lengths)  # the cap
@@ -501,7 +514,7 @@ def run_train(cfg: TrainConfig, curve_point: CurvePoint | None = None) -> Path:
                 if not sched.end_cycle(step, validate() if sched.validated else None):
                     log.info("stop at step %d: %s", step, sched.stopped)
                     break
-                opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # the warm restart:
+                opt = torch.optim.Adam(trainable(net), lr=cfg.lr, weight_decay=cfg.weight_decay)  # the warm restart:
                 log.info("restart at step %d: LR cycle %d/%d of (at most) %d steps", step, sched.index + 1,
                          len(lengths), lengths[sched.index])  # a fresh Adam and LR schedule
                 progress = cycle_progress(elapsed)

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""E-SCRNet training-step speed: fp32 vs bf16 autocast, channels-last vs contiguous, torch.compile, crops.
+"""E-SCRNet training-step speed: fp32 vs bf16 autocast, channels-last vs contiguous, torch.compile, crops, half
+the crops, a frozen stem.
 
 One process, the same batches, the same net shape, side by side (compare only within a run: the
 hosts differ from session to session). Each variant is timed over ``--steps`` optimiser steps
@@ -7,7 +8,8 @@ after ``--warmup`` untimed ones (torch.compile's start-up is reported separately
 forward + NIG loss + backward + Adam, as in ``fastunc scr train``; batch preparation (decode,
 augmentation) is timed on its own. The crop row trains on random windows of half the side with 4× the
 batch (the default at 320 px: the same pixels a step from 4× as many views); its ``images_per_s``
-counts whole images' worth of pixels.
+counts whole images' worth of pixels. Issue 41's levers: half the crops a step (half the pixels), and the first 3
+or 5 convolutions frozen (``SCRNet.freeze``: no backward below the first trainable layer).
 
     python scripts/bench_scr_step.py [--scene PATH] [--downscale D] [--json out/bench_scr_step.json]
 
@@ -30,26 +32,30 @@ from fastunc.evidential import evidential_loss
 from fastunc.scene import scene_bounds
 from fastunc.scr_net import NetConfig, SCRNet
 from fastunc.scr_data import SCRDataset, frame_targets, load_frames
-from fastunc.scr_train import TrainConfig, resolve_batch, resolve_precision
+from fastunc.scr_train import TrainConfig, resolve_batch, resolve_precision, trainable
 
 REDKITCHEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
-VARIANTS = (  # name, channels_last, bf16, compile, crop (side fraction; the batch grows by 1 / crop²)
-    ("fp32, channels-last, whole images", True, False, False, 1.0),
-    ("fp32, contiguous, whole images", False, False, False, 1.0),
-    ("bf16 autocast, channels-last, whole images", True, True, False, 1.0),
-    ("fp32, channels-last, torch.compile, whole images", True, False, True, 1.0),
-    ("fp32, channels-last, crops of half the side, 4x the batch", True, False, False, 0.5),
+VARIANTS = (  # name, channels_last, bf16, compile, crop (side fraction), images' pixels a step, frozen convolutions
+    ("fp32, channels-last, whole images", True, False, False, 1.0, 1.0, 0),
+    ("fp32, contiguous, whole images", False, False, False, 1.0, 1.0, 0),
+    ("bf16 autocast, channels-last, whole images", True, True, False, 1.0, 1.0, 0),
+    ("fp32, channels-last, torch.compile, whole images", True, False, True, 1.0, 1.0, 0),
+    ("fp32, channels-last, crops of half the side, 4x the batch", True, False, False, 0.5, 1.0, 0),
+    ("fp32, channels-last, crops of half the side, 2x the batch (half the pixels)", True, False, False, 0.5, 0.5, 0),
+    ("fp32, channels-last, crops, 4x the batch, first 3 convolutions frozen", True, False, False, 0.5, 1.0, 3),
+    ("fp32, channels-last, crops, 4x the batch, first 5 convolutions frozen", True, False, False, 0.5, 1.0, 5),
 )
 
 
 def time_variant(ds: SCRDataset, rng, *, channels_last: bool, bf16: bool, compile_: bool, steps: int, warmup: int,
-                 batch_size: int) -> dict:
+                 batch_size: float, freeze: int = 0) -> dict:
     torch.manual_seed(0)
     net = SCRNet(NetConfig(coord_scale=1.0)).train()
     if channels_last:
         net = net.to(memory_format=torch.channels_last)
+    net.freeze(freeze)
     fwd = torch.compile(net) if compile_ else net
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+    opt = torch.optim.Adam(trainable(net), lr=1e-4)
     batches = [ds.sample(rng.integers(0, len(ds), ds.cfg.batch_size), rng) for _ in range(2)]
     if not channels_last:
         for b in batches:
@@ -101,9 +107,9 @@ def main(argv=None) -> int:
     center = np.mean(scene_bounds(frames), axis=0)
     targets = [frame_targets(f, center) for f in frames]
     # crops: the same pixels a step as --batch-size whole images (resolve_batch, as `fastunc scr train`)
-    datasets = {c: SCRDataset(targets, resolve_batch(TrainConfig(scene=scene, crop=c), frames[0].rgb.shape[1],
-                                                     images=args.batch_size)) for c in {v[4] for v in VARIANTS}}
-    ds = datasets[1.0]
+    datasets = {(c, f): SCRDataset(targets, resolve_batch(TrainConfig(scene=scene, crop=c), frames[0].rgb.shape[1],
+                                                          images=args.batch_size * f)) for c, f in {v[4:6] for v in VARIANTS}}
+    ds = datasets[1.0, 1.0]
     rng = np.random.default_rng(0)
     t = time.perf_counter()
     for _ in range(10):
@@ -112,9 +118,9 @@ def main(argv=None) -> int:
     picks = range(len(VARIANTS)) if args.variants == "all" else [int(i) for i in args.variants.split(",")]
     rows = []
     for i in picks:
-        name, cl, bf16, comp, crop = VARIANTS[i]
-        r = time_variant(datasets[crop], rng, channels_last=cl, bf16=bf16, compile_=comp, steps=args.steps, warmup=args.warmup,
-                         batch_size=args.batch_size)
+        name, cl, bf16, comp, crop, share, freeze = VARIANTS[i]
+        r = time_variant(datasets[crop, share], rng, channels_last=cl, bf16=bf16, compile_=comp, steps=args.steps,
+                         warmup=args.warmup, batch_size=args.batch_size * share, freeze=freeze)
         rows.append({"variant": name, **r})
         print(f"{name}: {r['step_s'] * 1e3:.0f} ms/step, {r['images_per_s']:.1f} images/s (first step "
               f"{r['first_step_s']:.1f} s)", flush=True)

@@ -182,7 +182,7 @@ def results_markdown(res: dict) -> str:
             f"{label} " + ", ".join(f"{v:+.{d}f}" for v in diff[k]["per_seed"]) for k, label, d, _ in SHOWN) + "."]
     p = s["plateau_check_cm"]
     if p["per_seed"]:
-        out += ["", f"Plateau check: the control's extra real-only steps moved the median by "
+        out += ["", "Plateau check: the control's extra real-only steps moved the median by "
                     + ", ".join(f"{v:+.2f}" for v in p["per_seed"]) + " cm (per seed; near 0 = the base had converged)."]
     out += segments_markdown(s.get("segments", []))
     return "\n".join(out) + "\n"
@@ -223,6 +223,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of each arm (default 5e-4)")
     ap.add_argument("--stop", choices=("plateau", "cap"), default="",
                     help="each arm's stopping rule (fastunc.scr_schedule; default: the base's); --steps is its cap")
+    ap.add_argument("--freeze", type=int, default=None, metavar="N",
+                    help="each arm keeps the first N convolutions of the base fixed (default: the base's setting, 0)")
     ap.add_argument("-k", dest="k", type=int, default=100, help="views to select (default 100)")
     ap.add_argument("--view-geometry", choices=("tsdf", "render"), default="",
                     help="scene coordinates of the views arm's rendered views (default: the base's setting, tsdf)")
@@ -268,6 +270,8 @@ def main(argv=None) -> int:
         base_tc["scene"] = args.scene
     if args.stop:
         base_tc["stop"] = args.stop
+    if args.freeze is not None:
+        base_tc["freeze"] = args.freeze
     if base_tc.get("extra"):
         ap.error(f"--base {args.base}: trained with extra views {base_tc['extra']}; the base must be real-only")
 
@@ -283,7 +287,7 @@ def main(argv=None) -> int:
     results = {"info": {"scene": base_tc["scene"], "base": args.base, "base_step": int(ckpt["step"]),
                         "every": base_tc["every"], "downscale": base_tc["downscale"], "n_real": int(ckpt["n_real"]),
                         "render": args.render, "k": args.k, "n_selected": len(sel["selected_frames"]),
-                        "steps": args.steps, "lr": args.lr, "stop": views_tc.stop, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
+                        "steps": args.steps, "lr": args.lr, "stop": views_tc.stop, "freeze": views_tc.freeze, **{k: getattr(views_tc, k) for k in VIEWS_INFO},
                         "n_queries": int(base.get("n_queries", 0))},
                "base": base, "arms": {arm: [] for arm in ARMS}}
     curves, frames = {}, {arm: [] for arm in ARMS}

@@ -11,7 +11,7 @@ import pytest
 from fastunc.geometry import invert_pose, look_at, rigid_fit
 from fastunc.metrics import auroc, precision_coverage
 from fastunc.pose_calibration import (PoseCalibration, bound_coverage, expected_calibration_error, fit_calibration,
-                                      raw_measures, successes, uncalibrated, uncertainty_report)
+                                      raw_measures, uncalibrated, uncertainty_report)
 from fastunc.pose_solvers import error_radii, kabsch_covariance, pnp_covariance, prob_within
 
 K = np.array([[262.5, 0, 160.0], [0, 262.5, 120.0], [0, 0, 1]])

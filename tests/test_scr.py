@@ -20,7 +20,7 @@ from fastunc.scr_net import NetConfig, SCRNet, count_macs, count_params
 from fastunc.clock import TickClock, use_clock
 from fastunc.scr_data import SCRDataset, ViewTargets, frame_targets, load_render_views
 from fastunc.scr_predict import PredictConfig, load_checkpoint, predict_frame, run_predict, save_checkpoint
-from fastunc.scr_train import TrainConfig, run_train
+from fastunc.scr_train import TrainConfig
 
 TINY = dict(downscale=1, every=1, width=16, head_width=32, batch_size=4, lr=5e-3, ckpt_every=1000, log_every=10,
             restart=0.0, restarts=1,  # one LR cycle unless a test asks for the warm restart(s)
@@ -155,8 +155,12 @@ def test_auto_crop_and_batch_follow_the_image_width():
     assert resolved(crop=1.0) == (1.0, 8)
     assert resolved(batch_size=5) == (0.5, 5)
     assert resolved(crop=0.7, batch_size=3) == (0.7, 3)
+    assert resolved(batch_images=4) == (0.5, 16)  # half the pixels: 16 crops of half the side
+    assert resolved(batch_images=4, batch_size=5) == (0.5, 5)
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(scene="", batch_size=-1)
+    with pytest.raises(ValueError, match="batch_images"):
+        TrainConfig(scene="", batch_images=0)
 
 
 def test_shift_augmentation_translates_the_image():
@@ -737,3 +741,31 @@ def test_time_budget_splits_between_the_two_cycles(demo, tmp_path):
     lrs = _lrs(tmp_path / "budget")
     first, second = lrs[:ck["cycle_start"]], lrs[ck["cycle_start"]:]
     assert first[-1] < 0.1 * cfg.lr and max(second) > 0.5 * cfg.lr and second[-1] < 0.1 * cfg.lr
+
+
+def test_freeze_keeps_the_first_convolutions_and_resumes_to_the_same_weights(trained, tmp_path, monkeypatch):
+    """``freeze = 2``: a finetuning from the trained net leaves its first two convolutions bit-identical, moves
+    every other layer, gives the frozen weights no gradient, and a kill + --resume ends where a straight run does."""
+    run, cfg = trained
+    ft = replace(cfg, out=str(tmp_path / "ft"), steps=8, init=str(run), restart=0.0, l1_warmup=0.0, freeze=2,
+                 ckpt_every=4, eval_split="")
+    run_train(ft)
+    before, after = load_checkpoint(run)[0], load_checkpoint(tmp_path / "ft")[0]
+    convs = [(b, a) for b, a in zip(before.features, after.features) if isinstance(b, torch.nn.Conv2d)]
+    for i, (b, a) in enumerate(convs):
+        same = torch.equal(b.weight, a.weight) and torch.equal(b.bias, a.bias)
+        assert same == (i < 2), f"convolution {i}: {'unchanged' if same else 'changed'}"
+    assert not torch.equal(before.head.weight, after.head.weight)
+    cut = replace(ft, out=str(tmp_path / "cut"))
+    _train_killed_at_first_checkpoint(cut, monkeypatch)
+    run_train(replace(cut, resume=True))
+    _assert_same_weights(tmp_path / "ft", tmp_path / "cut")
+    net = load_checkpoint(run)[0]
+    net.freeze(2)
+    net(torch.zeros(1, 3, 48, 64)).sum().backward()
+    grads = [m.weight.grad for m in net.features if isinstance(m, torch.nn.Conv2d)]
+    assert grads[0] is None and grads[1] is None and grads[2] is not None
+    with pytest.raises(ValueError, match="freeze"):
+        net.freeze(99)
+    with pytest.raises(ValueError, match="freeze"):
+        TrainConfig(scene="x", freeze=-1)
