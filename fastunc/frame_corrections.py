@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 class FrameColorAffine(torch.nn.Module):
     """Per-training-frame affine colour transform ``C' = A_i C + b_i`` (exposure, white balance).
 
-    Parameters ``A`` [N, 3, 3] and ``b`` [N, 3] (``N`` training frames in :class:`fastunc.fit.RayData` order),
+    Parameters ``A`` [N, 3, 3] and ``b`` [N, 3] (``N`` training frames in :class:`fastunc.fit_data.RayData` order),
     initialised to the identity.  The transforms applied are *centred*: ``A_i = I + A[i] - mean(A)``,
     ``b_i = b[i] - mean(b)``, so they average to the identity over the frames.  Without that the
     field and the transforms can trade a common colour shift freely and the field's own (neutral)
@@ -81,7 +81,7 @@ class FramePoseCorrection(torch.nn.Module):
     """Per-training-frame camera refinement: a rotation ``R(ω_i)`` about the camera centre and a
     translation ``τ_i`` (world axes, metres), ``c2w'_i = [R(ω_i) R_i | t_i + τ_i]``.
 
-    Parameters ``omega`` and ``tau`` [N, 3] (``N`` training frames in :class:`fastunc.fit.RayData` order), zero
+    Parameters ``omega`` and ``tau`` [N, 3] (``N`` training frames in :class:`fastunc.fit_data.RayData` order), zero
     at the start.  Like :class:`FrameColorAffine` the applied corrections are *centred* (the mean
     ω and τ over the frames are subtracted), so the frames cannot drift together and the world frame
     stays the one of the input poses (renders at the scene's poses still line up).

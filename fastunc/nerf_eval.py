@@ -41,7 +41,8 @@ import numpy as np
 
 import torch
 
-from .fit import RayData, load_run, preview_panel
+from .fit import load_run, preview_panel
+from .fit_data import RayData
 from .frame_corrections import FrameColorAffine, FramePoseCorrection, nearest_appearance, train_cameras, transfer_to_world
 from .io import atomic_write_json, atomic_write_png
 from .geometry import color_agreement

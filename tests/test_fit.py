@@ -197,7 +197,7 @@ def test_depth_weight_ramps_log_linearly_then_holds():
 
 
 def test_unseen_cells_seed_what_invalid_pixels_look_at():
-    from fastunc.fit import depth_points, unseen_cells
+    from fastunc.fit_data import depth_points, unseen_cells
     from fastunc.kernels import OccupancyGrid
 
     frame = _wall_frame(slice(12, 20))
@@ -224,7 +224,7 @@ def test_unseen_cells_seed_what_invalid_pixels_look_at():
 
 
 def test_unseen_cells_stop_at_the_first_occupied_cell():
-    from fastunc.fit import unseen_cells
+    from fastunc.fit_data import unseen_cells
     from fastunc.kernels import OccupancyGrid
 
     frame = _wall_frame(slice(0, 32))  # no valid depth at all
@@ -383,7 +383,7 @@ def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
 
 
 def test_pose_correction_is_centred_and_matches_its_refined_poses(tiny_scene):
-    from fastunc.fit import RayData
+    from fastunc.fit_data import RayData
     from fastunc.frame_corrections import FramePoseCorrection
 
     data = RayData(load_scene(tiny_scene, split="train").frames)
