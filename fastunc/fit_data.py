@@ -20,7 +20,6 @@ from .unerf import camera_rays
 __all__ = ["RayData", "depth_points", "unseen_cells"]
 
 
-
 class RayData:
     """All training pixels, kept as images; rays are built per batch.
 

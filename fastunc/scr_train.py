@@ -269,17 +269,16 @@ def auto_downscale(scene: str | Path, split: str, width: int = 320) -> int:
 AUTO_CROP_PX = 160
 
 
-def resolve_batch(cfg: TrainConfig, width: int, images: float | None = None) -> TrainConfig:
+def resolve_batch(cfg: TrainConfig, width: int) -> TrainConfig:
     """``cfg`` with ``crop`` and ``batch_size`` resolved for training images ``width`` pixels wide.
 
     ``crop = 0``: ``min(1, AUTO_CROP_PX / width)`` (0.5 for 320-px images, 1 for the 160-px demo);
-    ``batch_size = 0``: ``round(images / crop²)``, ``images`` = ``cfg.batch_images`` unless given (with the
-    default 8: 32 crops of half the side, or 8 whole images — the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8
-    whole images in the same 30 minutes (docs/RESULTS.md, "E-SCRNet in 30 minutes").
+    ``batch_size = 0``: ``round(cfg.batch_images / crop²)`` (with the default 8: 32 crops of half the side, or 8
+    whole images — the same pixels a step).  Measured at 320×240 on RedKitchen: 32 half-side crops beat 8 whole
+    images in the same 30 minutes (docs/RESULTS.md, "E-SCRNet in 30 minutes").
     """
     crop = cfg.crop or min(1.0, AUTO_CROP_PX / float(width))
-    images = cfg.batch_images if images is None else images
-    batch = cfg.batch_size or max(1, int(round(images / crop**2)))
+    batch = cfg.batch_size or max(1, int(round(cfg.batch_images / crop**2)))
     return dataclasses.replace(cfg, crop=crop, batch_size=batch)
 
 

@@ -107,8 +107,8 @@ def main(argv=None) -> int:
     center = np.mean(scene_bounds(frames), axis=0)
     targets = [frame_targets(f, center) for f in frames]
     # crops: the same pixels a step as --batch-size whole images (resolve_batch, as `fastunc scr train`)
-    datasets = {(c, f): SCRDataset(targets, resolve_batch(TrainConfig(scene=scene, crop=c), frames[0].rgb.shape[1],
-                                                          images=args.batch_size * f)) for c, f in {v[4:6] for v in VARIANTS}}
+    datasets = {(c, f): SCRDataset(targets, resolve_batch(TrainConfig(scene=scene, crop=c, batch_images=args.batch_size * f),
+                                                          frames[0].rgb.shape[1])) for c, f in {v[4:6] for v in VARIANTS}}
     ds = datasets[1.0, 1.0]
     rng = np.random.default_rng(0)
     t = time.perf_counter()
