@@ -74,6 +74,7 @@ from .kernels.runtime import check_backend, init_taichi
 from .poses import write_poses
 from .progress import progress_bar
 from .scene import Frame, load_scene, scene_bounds
+from .threads import torch_threads
 from .unerf import FieldConfig, MarchConfig, UNeRF, render_image, render_rays
 
 log = logging.getLogger(__name__)
@@ -394,6 +395,7 @@ def fit(cfg: FitConfig, *, resume: bool = False, progress: bool = True, on_step=
 def _fit(cfg: FitConfig, resume: bool, progress: bool, on_step, stack: contextlib.ExitStack) -> dict:
     cfg.validate()
     init_taichi()
+    torch_threads()  # the MLPs on as many threads as the kernels, whatever ran before (a fixed count repeats)
     out = Path(cfg.out)
     ck_path = out / CHECKPOINT
     start_it = 0

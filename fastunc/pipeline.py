@@ -19,10 +19,13 @@ after another in this process. Both follow the same resume rules.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from pathlib import Path
 from typing import Callable
 
+from .determinism import ENV
 from .report import localize_hint, result_table, write_report
 from .scene_view import view_hint
 from .stages import (DEMO_SETTINGS, STAGES, PipelineConfig, cli_settings, ensure_demo_scene, file_config, prepare_run,
@@ -32,7 +35,7 @@ __all__ = ["run_pipeline", "run_demo", "register_cli"]
 
 
 def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: Callable[[str], None] = say,
-                 ran_before: tuple[str, ...] = (), engine: str = "serial") -> dict:
+                 ran_before: tuple[str, ...] = (), engine: str = "serial", deterministic: bool = False) -> dict:
     """Run (or resume) every stage, then write the report; returns the report dict.
 
     Args:
@@ -44,34 +47,60 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
             stages side by side in child processes, each on its share of the cores:
             :func:`fastunc.sweep.run_units`; ``progress`` must then be picklable, e.g. a module-level
             function). The same stages run either way, under the same rules.
+        deterministic: repeat bit for bit for a fixed config, seed and ``FASTUNC_THREADS``: every stage in
+            :mod:`fastunc.determinism`'s mode (``$FASTUNC_DETERMINISTIC=1`` while it runs), and under the
+            local engine each stage on a fixed thread count (its own, once that many cores are free; no
+            cores lent), so the stages share the cores less and the run takes longer. Without it a
+            training stage's thread count follows which stages happen to run beside it, and with it the
+            last bits of torch's reductions.
 
     Returns:
         the report (as ``RUN/report.json``); ``report["stages"]`` says which stages ran or were skipped.
     """
-    if engine == "local":
-        from .sweep import run_units
-        from .threads import num_threads
-        from .units import Unit, pipeline_units, ran_before_unit
-
-        t_all = time.perf_counter()
-        before = [Unit(name, ran_before_unit, (name,)) for name in ran_before]
-        units = before + pipeline_units(cfg, after=tuple(ran_before), redo=redo, progress=progress)
-        # all the cores FASTUNC_THREADS allows, shared among the stages that run at once
-        report = run_units(units, engine="local", cpus=num_threads())["report"]
-        progress(f"report: {Path(cfg.out) / 'report.md'} ({time.perf_counter() - t_all:.0f} s wall, stages side by side)")
-        return report
-    if engine != "serial":
+    if engine not in ("serial", "local"):
         raise ValueError(f"engine: expected 'serial' or 'local', got {engine!r}")
-    run = prepare_run(cfg, redo)
-    configs = stage_configs(cfg)
-    t_all = time.perf_counter()
-    ran: set[str] = set(ran_before)
-    for stage in STAGES:
-        if run_stage(cfg, stage, configs=configs, ran=ran, redo=redo, progress=progress):
-            ran.add(stage)
-    report = write_report(cfg, ran, time.perf_counter() - t_all)
-    progress(f"report: {run / 'report.md'}")
-    return report
+    with _deterministic_env(deterministic):
+        if engine == "local":
+            from .sweep import run_units
+            from .threads import num_threads
+            from .units import Unit, pipeline_units, ran_before_unit
+
+            t_all = time.perf_counter()
+            before = [Unit(name, ran_before_unit, (name,)) for name in ran_before]
+            units = before + pipeline_units(cfg, after=tuple(ran_before), redo=redo, progress=progress)
+            # all the cores FASTUNC_THREADS allows, shared among the stages that run at once
+            report = run_units(units, engine="local", cpus=num_threads(), fixed_threads=deterministic)["report"]
+            progress(f"report: {Path(cfg.out) / 'report.md'} ({time.perf_counter() - t_all:.0f} s wall, "
+                     f"stages side by side{', fixed threads' if deterministic else ''})")
+            return report
+        run = prepare_run(cfg, redo)
+        configs = stage_configs(cfg)
+        t_all = time.perf_counter()
+        ran: set[str] = set(ran_before)
+        for stage in STAGES:
+            if run_stage(cfg, stage, configs=configs, ran=ran, redo=redo, progress=progress):
+                ran.add(stage)
+        report = write_report(cfg, ran, time.perf_counter() - t_all)
+        progress(f"report: {run / 'report.md'}")
+        return report
+
+
+@contextlib.contextmanager
+def _deterministic_env(on: bool):
+    """With ``on``: ``$FASTUNC_DETERMINISTIC=1`` for the block (every stage reads it; the local engine's
+    children inherit it); without, nothing changes."""
+    if not on:
+        yield
+        return
+    prev = os.environ.get(ENV)
+    os.environ[ENV] = "1"
+    try:
+        yield
+    finally:
+        if prev is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = prev
 
 
 # ----------------------------------------------------------------------------------------------
@@ -79,8 +108,9 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
 
 
 def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[str, ...] = (),
-             progress: Callable[[str], None] = say, engine: str = "serial") -> dict:
-    """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent."""
+             progress: Callable[[str], None] = say, engine: str = "serial", deterministic: bool = False) -> dict:
+    """The pipeline on the built-in demo scene, generated into ``OUT/scene`` if absent (the other arguments:
+    :func:`run_pipeline`'s)."""
     config = dict(config or {})
     bad = sorted({"scene", "out"} & set(config))
     if bad:
@@ -90,7 +120,7 @@ def run_demo(out: str = "runs/demo", *, config: dict | None = None, redo: tuple[
     cfg = PipelineConfig(scene=str(scene), out=str(run)).merged(DEMO_SETTINGS).merged(config)
     cfg.validate()  # bad settings fail before minutes of work
     ran = ("scene",) if ensure_demo_scene(run, progress) else ()
-    return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran, engine=engine)
+    return run_pipeline(cfg, redo=redo, progress=progress, ran_before=ran, engine=engine, deterministic=deterministic)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -104,7 +134,7 @@ def _pipeline_cli(args) -> int:
         cfg.scene = args.scene
     if args.out is not None:
         cfg.out = args.out
-    report = run_pipeline(cfg, redo=tuple(args.redo or ()), engine=args.engine)
+    report = run_pipeline(cfg, redo=tuple(args.redo or ()), engine=args.engine, deterministic=args.deterministic)
     print(result_table(report))
     print(f"report: {Path(cfg.out) / 'report.md'}")
     print(view_hint(cfg.out))
@@ -116,7 +146,8 @@ def _demo_cli(args) -> int:
     t0 = time.perf_counter()
     config = file_config(args.config)
     PipelineConfig.from_dict(config, where=args.config or "config")  # unknown keys fail here
-    report = run_demo(args.out, config={**config, **cli_settings(args)}, redo=tuple(args.redo or ()), engine=args.engine)
+    report = run_demo(args.out, config={**config, **cli_settings(args)}, redo=tuple(args.redo or ()), engine=args.engine,
+                      deterministic=args.deterministic)
     print(result_table(report))
     print(f"demo: {time.perf_counter() - t0:.0f} s this run ({report['total_stage_seconds']:.0f} s over all stages); "
           f"report: {Path(args.out) / 'report.md'}")
@@ -136,6 +167,9 @@ def _common(p) -> None:
                    help="local (default): independent stages side by side, each in its own process on its share "
                    "of the cores (the fit beside the base E-SCRNet, the finetuning beside its control); serial: "
                    "one after another in this process")
+    p.add_argument("--deterministic", action="store_true",
+                   help="repeat bit for bit for a fixed config, seed and FASTUNC_THREADS: every stage in its "
+                   "deterministic mode and on a fixed thread count (no cores lent between stages; slower)")
 
 
 def register_cli(sub) -> None:

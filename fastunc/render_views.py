@@ -81,6 +81,7 @@ from .poses import read_pose_matrix, read_matrix, read_poses
 from .progress import progress_bar
 from .scene import SEVEN_SCENES_HW, Frame, load_scene, read_rgb
 from .scene_layouts import SEVEN_SCENES_DEPTH_K
+from .threads import torch_threads
 from .unerf import MarchConfig, render_image
 from .viz import colorize, hstack_panels
 
@@ -382,6 +383,7 @@ def render_views(cfg: RenderConfig, progress: bool = True) -> dict:
     from .kernels.runtime import init_taichi
 
     init_taichi()
+    torch_threads()  # the MLPs on as many threads as the kernels, whatever ran before (a fixed count repeats)
     rows, n_rendered, seconds = [], 0, 0.0
     oob = ~in_bounds(np.stack([v.c2w[:3, 3] for v in views]), aabb)
     bar = progress_bar(views, desc=f"render {out.name}", unit="view", disable=not progress)

@@ -25,7 +25,8 @@ Resuming.  A stage is *complete* when its marker ``RUN/stages/<stage>.json`` exi
 written atomically after all of the stage's outputs (which are themselves written atomically by the
 stage modules), so an interrupted stage never looks complete.  On a re-run a complete stage is
 skipped unless (a) its settings changed (the marker records them: the stage's config section and the
-top-level values it uses; ``threads`` is left out, as it changes only the speed), (b) a stage it
+top-level values it uses; ``threads`` is left out: it changes the speed, and the rounding of torch's
+reductions, not what is computed), (b) a stage it
 depends on ran in this invocation, or (c) ``redo`` names it; then its outputs are removed and it
 runs again.  The marker also records the stage's whole config as it ran, defaults included: a stage
 skipped although this version's defaults differ (an upgrade changed one) says which, and that
@@ -229,8 +230,9 @@ def stage_configs(cfg: PipelineConfig) -> dict:
             "control": control, "localize": loc}
 
 
-#: Stage-table fields that change only how fast a stage runs, not what it computes: left out of the
-#: settings a marker records, so a run resumed with another thread count skips its finished stages.
+#: Stage-table fields that change how fast a stage runs, not what it computes (a thread count also moves
+#: the last bits of torch's reductions: ``--deterministic`` fixes it): left out of the settings a marker
+#: records, so a run resumed with another thread count skips its finished stages.
 SPEED_ONLY = ("threads",)
 
 

@@ -127,7 +127,7 @@ def ray_available() -> bool:
 
 def run_units(units: list[Unit], *, engine: str = "serial", address: str | None = None, cpus: int | None = None,
               retries: int = 3, on_done: Callable[[Unit, Any, dict], None] | None = None,
-              progress: Callable[[str], None] = _say) -> dict[str, Any]:
+              progress: Callable[[str], None] = _say, fixed_threads: bool = False) -> dict[str, Any]:
     """Run every unit, each after its dependencies; returns ``{name: result}``.
 
     Args:
@@ -141,6 +141,10 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
         on_done: called in this process as ``on_done(unit, result, info)`` when a unit finishes
             (``info``: ``seconds``, ``pid``, ``host`` of the run).
         progress: one line per event.
+        fixed_threads: local engine only: every unit runs on exactly ``min(unit.cpus, cpus)`` threads from
+            start to end (it waits until that many cores are free; no cores are lent), so that a fixed
+            seed and thread count repeat a run bit for bit (torch's reductions round by their thread
+            split); the default shares and lends cores for speed.
 
     Raises:
         ValueError: bad arguments or units (naming them); a unit's own exception is re-raised (under
@@ -161,10 +165,13 @@ def run_units(units: list[Unit], *, engine: str = "serial", address: str | None 
             raise ValueError("address: needs Ray, which is not installed (pip install 'fastunc[cluster]')")
     if engine in ("serial", "local") and address:
         raise ValueError("address: only with the Ray engine")
+    if fixed_threads and engine != "local":
+        raise ValueError(f"fixed_threads: only with the local engine, not {engine!r} (serial units share this "
+                         "process's threads; Ray units run on the cpus they reserve)")
     if engine == "serial":
         return _run_serial(units, on_done, progress)
     if engine == "local":
-        return _run_local(units, on_done, cpus)
+        return _run_local(units, on_done, cpus, fixed_threads)
     if not ray_available():
         raise ValueError("engine 'ray': Ray is not installed (pip install 'fastunc[cluster]')")
     import ray
@@ -196,15 +203,17 @@ def _run_serial(units: list[Unit], on_done, progress) -> dict[str, Any]:
     return results
 
 
-def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
+def _run_local(units: list[Unit], on_done, cpus: int | None, fixed: bool = False) -> dict[str, Any]:
     """The ``local`` engine: each unit in a fresh spawned child (its own Taichi and torch, initialised
     with the threads it was given), started once its dependencies are done and a core is free.
 
     Cores: a unit starts with a fair share of the free cores among the units ready then (at most its
     ``cpus``).  Cores left idle while units run are lent to the running units that grow (``grows``,
     up to their ``cpus``), and taken back when a unit becomes ready and finds no free core; the grant
-    lives in shared memory that the growing unit's training loop follows once per step.  When a unit
-    fails, the units still running are stopped and its error is raised."""
+    lives in shared memory that the growing unit's training loop follows once per step.  ``fixed``: a unit
+    starts only when ``min(cpus, total)`` cores are free, runs on exactly that many, and nothing is lent
+    (the thread counts, and with them the results, do not follow the timing).  When a unit fails, the
+    units still running are stopped and its error is raised."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
@@ -233,22 +242,28 @@ def _run_local(units: list[Unit], on_done, cpus: int | None) -> dict[str, Any]:
     try:
         while pending or running:
             ready = [u for u in pending if all(d in results for d in u.deps)]
-            while free() < len(ready):  # ready units waiting: take back the cores lent to growing units
+            while not fixed and free() < len(ready):  # ready units waiting: take back the cores lent to growing units
                 lent = [u for u in running.values() if grants[slot[u.name]] > started[u.name]]
                 if not lent:
                     break
                 u = max(lent, key=lambda v: grants[slot[v.name]])
                 grants[slot[u.name]] -= 1
             while ready and free() > 0:
-                u = ready.pop(0)
-                n = max(1, min(int(u.cpus), free() // (len(ready) + 1)))  # a fair share of what is free now
+                if fixed:  # its own count or nothing: wait for the cores (list order decides who goes first)
+                    n = min(int(ready[0].cpus), total)
+                    if free() < n:
+                        break
+                    u = ready.pop(0)
+                else:
+                    u = ready.pop(0)
+                    n = max(1, min(int(u.cpus), free() // (len(ready) + 1)))  # a fair share of what is free now
                 pending.remove(u)
                 started[u.name] = n
                 grant(u, n)
                 fut = pool.submit(_execute, u.fn, u.args, {d: results[d] for d in u.deps}, n, True,
-                                  slot[u.name] if u.grows else None)
+                                  slot[u.name] if u.grows and not fixed else None)
                 running[fut] = u
-            growing = [u for u in running.values() if u.grows]
+            growing = [u for u in running.values() if u.grows and not fixed]
             while free() > 0 and any(grants[slot[u.name]] < u.cpus for u in growing):  # lend idle cores
                 u = min((v for v in growing if grants[slot[v.name]] < v.cpus), key=lambda v: grants[slot[v.name]])
                 grant(u, grants[slot[u.name]] + 1)

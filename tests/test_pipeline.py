@@ -11,7 +11,6 @@ import pytest
 from fastunc import pipeline as pl
 from fastunc import stages as sg
 from fastunc.cli import main
-from fastunc.demo_scene import make_demo_scene
 from fastunc.pipeline import run_pipeline
 from fastunc.scr_train import SPARSE_RESTARTS
 from fastunc.stages import PipelineConfig
@@ -41,10 +40,9 @@ class Boom(RuntimeError):
     pass
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return make_demo_scene(tmp_path_factory.mktemp("pipe") / "scene", width=64, height=48, n_train=12, n_test=3,
-                           supersample=1)
+@pytest.fixture
+def scene(pipe_scene):
+    return pipe_scene  # conftest.py's, shared with the other pipeline tests
 
 
 def _cfg(scene, out, **over):
@@ -135,7 +133,7 @@ def test_pipeline_end_to_end_and_resume(scene, tmp_path, monkeypatch):
     # a changed localize setting re-runs localize only; redo re-runs a stage and what depends on it
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100}), progress=lines.append)
     assert [s for s, st in _status(report).items() if st == "ran"] == ["localize"]
-    # other thread counts change only the speed: nothing re-runs
+    # other thread counts re-run nothing (they move only the last bits of torch's reductions)
     threads2 = {s: {"threads": 2} for s in ("scr", "select", "finetune")}
     report = run_pipeline(_cfg(scene, out, localize={"iterations": 100, "threads": 2}, **threads2), progress=lines.append)
     assert [s for s, st in _status(report).items() if st == "ran"] == []
@@ -194,18 +192,54 @@ def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp
     assert "defaults" not in skipped(cfg, dataclasses.replace(cc, free_fraction=0.5))
 
 
-def test_local_engine_runs_the_same_stages_and_resumes(scene, tmp_path):
-    # the stages side by side in child processes: every stage runs once, the report is complete,
-    # and a second run (serial) finds everything done
+def _tensors(obj, key=""):
+    """``{path: tensor}`` of every tensor in a (nested) checkpoint."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        return {key: obj}
+    if isinstance(obj, dict):
+        return {k: v for name, sub in obj.items() for k, v in _tensors(sub, f"{key}/{name}").items()}
+    if isinstance(obj, (list, tuple)):
+        return {k: v for i, sub in enumerate(obj) for k, v in _tensors(sub, f"{key}/{i}").items()}
+    return {}
+
+
+def test_local_engine_deterministic_repeats_the_serial_run_bit_for_bit(scene, pipe_run, tmp_path):
+    # the stages side by side in child processes, each on a fixed thread count: every stage runs once,
+    # the report is complete, and every trained net and every query's record equals the straight serial
+    # run's (conftest.py's) bit for bit; a second run (serial) finds everything done.  (TINY's nets are too
+    # small for torch to split them over threads, so here the lending engine would repeat them too; that
+    # fixed_threads never lets a count follow the timing is tests/test_sweep.py's)
+    from fastunc.io import read_torch
+
     out = tmp_path / "local"
-    report = run_pipeline(_cfg(scene, out), engine="local")
+    lines = []
+    report = run_pipeline(_cfg(scene, out), engine="local", deterministic=True, progress=lines.append)
     assert set(_status(report).values()) == {"ran"} and len(report["results"]) == 3
     assert all(r["summary"]["n_queries"] == 3 for r in report["results"])
     assert (out / "report.md").is_file() and (out / "figures" / "cdf.png").is_file()
+    for stage in ("fit", "scr", "finetune", "control"):
+        mine, ref = (_tensors(read_torch(r / stage / "checkpoint.pt")) for r in (out, pipe_run))
+        assert mine.keys() == ref.keys() and mine, stage
+        for k in ref:
+            assert torch_equal(mine[k], ref[k]), f"{stage}: {k} differs from the serial run's"
+    for net in ("real", "control", "finetuned"):  # every query's record but its time (the tiny nets may fail them all)
+        mine, ref = ([{k: v for k, v in q.items() if k != "ms"} for q in json.loads((r / "localize" / net /
+                                                                                   "queries.json").read_text())]
+                     for r in (out, pipe_run))
+        assert mine == ref and len(ref) == 3, net
+    assert any("fixed threads" in s for s in lines)
     report = run_pipeline(_cfg(scene, out), progress=lambda s: None)
     assert set(_status(report).values()) == {"skipped"}
     with pytest.raises(ValueError, match="engine"):
         run_pipeline(_cfg(scene, out), engine="threads")
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))
 
 
 def test_config_errors(scene, tmp_path):

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-from fastunc.demo_scene import make_demo_scene
 from test_pipeline import TINY
 
 _SPEC = importlib.util.spec_from_file_location("reproduce_tables",
@@ -57,10 +56,9 @@ def test_tables_markdown_gives_the_method_comparison_per_seed():
     assert "own comparison" not in rt.tables_markdown({"scene": "s", "info": {}, "rows": {"high": [_summary(4.0)]}})
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return make_demo_scene(tmp_path_factory.mktemp("rt") / "scene", width=64, height=48, n_train=12, n_test=3,
-                           supersample=1)
+@pytest.fixture
+def scene(pipe_scene):
+    return pipe_scene  # conftest.py's
 
 
 def test_units_put_every_row_once_before_the_further_seeds(scene, tmp_path):

@@ -14,17 +14,13 @@ import numpy as np
 import pytest
 
 from fastunc.cli import main
-from fastunc.demo_scene import make_demo_scene
 from fastunc.fit import load_run
 from fastunc.geometry import project
 from fastunc.io import read_json
 from fastunc.localizer import summarize_errors
-from fastunc.pipeline import run_pipeline
-from fastunc.stages import PipelineConfig
 from fastunc.poses import read_pose_matrix
 from fastunc.scene import load_scene
 from fastunc import scene_view as sv
-from test_pipeline import TINY
 
 _SPEC = importlib.util.spec_from_file_location("viewer_screenshot",
                                                Path(__file__).parents[1] / "scripts" / "viewer_screenshot.py")
@@ -34,13 +30,9 @@ _SPEC.loader.exec_module(shot)
 CLOUD = sv.CloudConfig(max_views=3, max_side=32)
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("view")
-    scene = make_demo_scene(root / "scene", width=64, height=48, n_train=12, n_test=3, supersample=1)
-    cfg = PipelineConfig.from_dict({**TINY, "scene": str(scene), "out": str(root / "run")})
-    run_pipeline(cfg, progress=lambda s: None)
-    return root / "run"
+@pytest.fixture
+def run(pipe_run):
+    return pipe_run  # conftest.py's straight TINY pipeline run
 
 
 def test_locate_run_kinds(run, tmp_path):

@@ -13,7 +13,6 @@ import pytest
 
 from fastunc import sweep as sw
 from fastunc.cli import main
-from fastunc.demo_scene import make_demo_scene
 from fastunc.stages import STAGES, PipelineConfig
 from fastunc.sweep import run_units
 from fastunc.units import MEMORY_GB, Unit, check_units
@@ -160,9 +159,8 @@ def test_auto_runs_serially_when_a_local_ray_does_not_start(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return make_demo_scene(tmp_path_factory.mktemp("sweep") / "scene", width=64, height=48, n_train=12, n_test=3,
-                           supersample=1)
+def scene(pipe_scene):
+    return pipe_scene  # conftest.py's
 
 
 def test_pipeline_units_follow_the_stages_and_seed_every_stage(scene, tmp_path):
@@ -348,6 +346,36 @@ def test_local_engine_lends_idle_cores_to_growing_units_and_takes_them_back(tmp_
     # a unit that does not grow keeps the count it started with, however many cores fall idle
     res = run_units([Unit("fixed", _threads, cpus=2), Unit("short", _stamp, (0.1,))], engine="local", cpus=2)
     assert res["fixed"]["torch"] == 1
+
+
+def _grower_once(folder, inputs):
+    """A growing unit's step: follow the grant once and report the counts (fixed mode binds no grant)."""
+    from fastunc.threads import follow_grant
+
+    return {**_threads(inputs, folder), "followed": follow_grant()}
+
+
+def test_local_engine_fixed_threads_runs_each_unit_on_its_own_count(tmp_path):
+    # fixed_threads: "a" and "b" (1 core each) run side by side; "big" (2 cores, growing) is ready at
+    # once too but waits until both cores are free, then runs on exactly 2; "tail" asks for 1 and gets 1
+    # although both cores are idle then, and nothing is ever lent (the counts never follow the timing)
+    d = str(tmp_path)
+    units = [Unit("a", _meet, (d, "a", "b"), cpus=1), Unit("b", _meet, (d, "b", "a"), cpus=1),
+             Unit("big", _grower_once, (d,), cpus=2, grows=True),
+             Unit("tail", _threads_in, (d,), deps=("big",), cpus=1, grows=True)]
+    infos = {}
+    res = run_units(units, engine="local", cpus=2, fixed_threads=True,
+                    on_done=lambda u, r, info: infos.setdefault(u.name, info))
+    assert res["a"]["met"] and res["b"]["met"]
+    assert res["big"]["done_before"] == ["a.done", "b.done"]  # it waited for both cores
+    assert res["big"]["torch"] == res["big"]["followed"] == 2 and res["big"]["env"] == "2"
+    assert res["tail"]["torch"] == 1
+    assert {u: (i["cpus"], i["cpus_peak"]) for u, i in infos.items()} == {u: (n, n) for u, n in
+                                                                          (("a", 1), ("b", 1), ("big", 2), ("tail", 1))}
+    # a unit asking for more cores than there are runs on all of them
+    assert run_units([Unit("wide", _threads, cpus=4)], engine="local", cpus=2, fixed_threads=True)["wide"]["torch"] == 2
+    with pytest.raises(ValueError, match="fixed_threads"):
+        run_units([Unit("one", _threads)], engine="serial", fixed_threads=True)
 
 
 def _logs(inputs):
