@@ -26,7 +26,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 __all__ = ["OutputError", "describe_os_error", "make_dirs", "remove_stale_temps", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_torch_save",
-           "atomic_save_npz", "atomic_write_png", "read_json", "read_torch"]
+           "atomic_save_npz", "atomic_write_png", "read_json", "read_torch", "checkpoint_tensors"]
 
 
 def _file_mode() -> int:
@@ -203,6 +203,19 @@ def read_torch(path):
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
         raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+
+
+def checkpoint_tensors(obj, prefix: str = "") -> dict:
+    """Every tensor in a (nested dict / list) checkpoint as ``{path: tensor}``, paths like
+    ``prefix.state_dict.conv1.weight`` or ``prefix.optimizer.state.0.exp_avg`` (what a bit-for-bit
+    comparison of two runs walks)."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        return {prefix: obj}
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    return {k: v for name, sub in items for k, v in checkpoint_tensors(sub, f"{prefix}.{name}" if prefix else
+                                                                        str(name)).items()}
 
 
 def atomic_save_npz(path, **arrays) -> Path:

@@ -125,25 +125,10 @@ def _config(stage: str, scene: Path, out: Path) -> Path:
 
 def _tensors(ck: dict, stage: str) -> dict:
     """The state a resumed run must reproduce: {name: tensor}."""
-    import torch
-
-    out = {}
-
-    def walk(prefix, v):
-        if isinstance(v, torch.Tensor):
-            out[prefix] = v
-        elif isinstance(v, dict):
-            for k, x in v.items():
-                walk(f"{prefix}.{k}", x)
-        elif isinstance(v, (list, tuple)):
-            for i, x in enumerate(v):
-                walk(f"{prefix}[{i}]", x)
+    from fastunc.io import checkpoint_tensors
 
     keys = ("model", "optimizer", "appearance", "poses") if stage == "fit" else ("state_dict", "optimizer")
-    for k in keys:
-        if k in ck:
-            walk(k, ck[k])
-    return out
+    return checkpoint_tensors({k: ck[k] for k in keys if k in ck})
 
 
 def compare(run_a: Path, run_b: Path, stage: str) -> dict:

@@ -192,26 +192,15 @@ def test_a_skipped_stage_names_the_defaults_that_changed_since_it_ran(scene, tmp
     assert "defaults" not in skipped(cfg, dataclasses.replace(cc, free_fraction=0.5))
 
 
-def _tensors(obj, key=""):
-    """``{path: tensor}`` of every tensor in a (nested) checkpoint."""
-    import torch
-
-    if isinstance(obj, torch.Tensor):
-        return {key: obj}
-    if isinstance(obj, dict):
-        return {k: v for name, sub in obj.items() for k, v in _tensors(sub, f"{key}/{name}").items()}
-    if isinstance(obj, (list, tuple)):
-        return {k: v for i, sub in enumerate(obj) for k, v in _tensors(sub, f"{key}/{i}").items()}
-    return {}
-
-
 def test_local_engine_deterministic_repeats_the_serial_run_bit_for_bit(scene, pipe_run, tmp_path):
     # the stages side by side in child processes, each on a fixed thread count: every stage runs once,
     # the report is complete, and every trained net and every query's record equals the straight serial
     # run's (conftest.py's) bit for bit; a second run (serial) finds everything done.  (TINY's nets are too
     # small for torch to split them over threads, so here the lending engine would repeat them too; that
     # fixed_threads never lets a count follow the timing is tests/test_sweep.py's)
-    from fastunc.io import read_torch
+    import torch
+
+    from fastunc.io import checkpoint_tensors, read_torch
 
     out = tmp_path / "local"
     lines = []
@@ -220,10 +209,10 @@ def test_local_engine_deterministic_repeats_the_serial_run_bit_for_bit(scene, pi
     assert all(r["summary"]["n_queries"] == 3 for r in report["results"])
     assert (out / "report.md").is_file() and (out / "figures" / "cdf.png").is_file()
     for stage in ("fit", "scr", "finetune", "control"):
-        mine, ref = (_tensors(read_torch(r / stage / "checkpoint.pt")) for r in (out, pipe_run))
+        mine, ref = (checkpoint_tensors(read_torch(r / stage / "checkpoint.pt")) for r in (out, pipe_run))
         assert mine.keys() == ref.keys() and mine, stage
         for k in ref:
-            assert torch_equal(mine[k], ref[k]), f"{stage}: {k} differs from the serial run's"
+            assert mine[k].dtype == ref[k].dtype and torch.equal(mine[k], ref[k]), f"{stage}: {k} differs from serial"
     for net in ("real", "control", "finetuned"):  # every query's record but its time (the tiny nets may fail them all)
         mine, ref = ([{k: v for k, v in q.items() if k != "ms"} for q in json.loads((r / "localize" / net /
                                                                                    "queries.json").read_text())]
@@ -234,12 +223,6 @@ def test_local_engine_deterministic_repeats_the_serial_run_bit_for_bit(scene, pi
     assert set(_status(report).values()) == {"skipped"}
     with pytest.raises(ValueError, match="engine"):
         run_pipeline(_cfg(scene, out), engine="threads")
-
-
-def torch_equal(a, b) -> bool:
-    import torch
-
-    return a.dtype == b.dtype and a.shape == b.shape and bool(torch.equal(a, b))
 
 
 def test_config_errors(scene, tmp_path):
