@@ -5,7 +5,8 @@
                                                  [--config FILE]
 
 Runs ``fastunc demo`` ``--runs`` times in each mode, interleaved (default, deterministic, default, ...),
-each in a fresh process with its own run folder under ``--out`` (the demo scene is made once and copied).
+each in a fresh process with its own run folder under ``--out`` (the demo scene is made once and copied);
+a run finished by an earlier invocation (its ``bench_run.json``) is read back, not run again.
 Per run: the wall time of the command and of each stage (``report.json``), and the method's comparison
 (views - control). Per mode: the largest absolute difference of every trained net (fit, scr, finetune,
 control checkpoints: every tensor) between its first run and each later one, and whether the localized
@@ -64,6 +65,25 @@ def _one(out: Path, deterministic: bool, args) -> dict:
                         for r in rep["results"]}}
 
 
+def table(res: dict) -> str:
+    """Markdown: per mode, the walls, the nets' differences from the mode's first run, and per run the
+    accuracy under 5 cm/5 deg of the base, the control and the views."""
+    rows = ["| mode | runs | wall (s) | max abs diff vs the first run (fit / scr / finetune / control) | queries equal | "
+            "bit-identical |", "|---|---|---|---|---|---|"]
+    for name, m in res["modes"].items():
+        walls = ", ".join(f"{w:.0f}" for w in m["wall_seconds"])
+        d = "; ".join(" / ".join(f"{x[n]:.1e}" for n in NETS) for x in m["max_abs_diff_vs_first"])
+        rows.append(f"| {name} | {len(m['wall_seconds'])} | {walls} | {d} | {m['queries_equal_vs_first']} | "
+                    f"{'yes' if m['bit_identical'] else 'no'} |")
+    rows += ["", "| run | base / control / views < 5 cm/5° (%) | views - control (points) |", "|---|---|---|"]
+    for r in res["runs"]:
+        acc = " / ".join(f"{r['results'][n]['acc_5cm_5deg']:.1f}" if n in r["results"] else "-"
+                         for n in ("real", "control", "finetuned"))
+        c = (r.get("comparison") or {}).get("views_minus_control_acc5")
+        rows.append(f"| {Path(r['out']).name} | {acc} | {'-' if c is None else f'{c:+.1f}'} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=2, help="runs per mode (>= 2 to compare)")
@@ -79,14 +99,21 @@ def main(argv=None) -> int:
     for i in range(args.runs):
         for det in (False, True):
             out = root / f"{'deterministic' if det else 'default'}-{i}"
+            done = out / "bench_run.json"
+            if done.is_file():  # finished by an earlier invocation: resumed, not run again
+                runs[det].append(json.loads(done.read_text()))
+                print(f"run {out.name}: done before ({runs[det][-1]['wall_seconds']:.0f} s)", flush=True)
+                continue
             if out.exists():
                 shutil.rmtree(out)
             first = runs[False][0]["out"] if runs[False] else None
-            if first:  # the same scene for every run, not made again
-                out.mkdir(parents=True)
+            if first:  # the same scene for every run, not made again (the scene and its marker)
                 shutil.copytree(Path(first) / "scene", out / "scene")
+                (out / "stages").mkdir()
+                shutil.copy2(Path(first) / "stages" / "scene.json", out / "stages" / "scene.json")
             print(f"run {out.name} ...", flush=True)
             r = _one(out, det, args)
+            atomic_write_json(done, r)
             runs[det].append(r)
             print(f"  {r['wall_seconds']:.0f} s", flush=True)
     modes = {}
@@ -103,13 +130,7 @@ def main(argv=None) -> int:
            "config": args.config, "runs": runs[False] + runs[True], "modes": modes}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.json, res)
-    print("| mode | runs | wall (s) | max abs diff vs the first run (fit / scr / finetune / control) | queries equal | bit-identical |")
-    print("|---|---|---|---|---|---|")
-    for name, m in modes.items():
-        walls = ", ".join(f"{w:.0f}" for w in m["wall_seconds"])
-        d = "; ".join(" / ".join(f"{x[n]:.1e}" for n in NETS) for x in m["max_abs_diff_vs_first"])
-        print(f"| {name} | {len(m['wall_seconds'])} | {walls} | {d} | {m['queries_equal_vs_first']} | "
-              f"{'yes' if m['bit_identical'] else 'no'} |")
+    print(table(res))
     return 0
 
 
