@@ -28,7 +28,7 @@ import os
 
 import torch
 
-__all__ = ["deterministic", "resolve_deterministic", "ENV"]
+__all__ = ["deterministic", "resolve_deterministic", "forced_on", "ENV"]
 
 ENV = "FASTUNC_DETERMINISTIC"
 _ON, _OFF = ("1", "on", "true", "yes"), ("0", "off", "false", "no")
@@ -60,3 +60,22 @@ def deterministic(enabled: bool = True):
         yield
     finally:
         torch.use_deterministic_algorithms(prev, warn_only=prev_warn)
+
+
+@contextlib.contextmanager
+def forced_on(on: bool = True):
+    """With ``on``: ``$FASTUNC_DETERMINISTIC=1`` for the block (restored afterwards), so that every stage run
+    in it, and every child process it starts, is deterministic whatever its config says; without, nothing
+    changes."""
+    if not on:
+        yield
+        return
+    prev = os.environ.get(ENV)
+    os.environ[ENV] = "1"
+    try:
+        yield
+    finally:
+        if prev is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = prev

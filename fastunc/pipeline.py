@@ -19,13 +19,11 @@ after another in this process. Both follow the same resume rules.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import time
 from pathlib import Path
 from typing import Callable
 
-from .determinism import ENV
+from .determinism import forced_on
 from .report import localize_hint, result_table, write_report
 from .scene_view import view_hint
 from .stages import (DEMO_SETTINGS, STAGES, PipelineConfig, cli_settings, ensure_demo_scene, file_config, prepare_run,
@@ -59,7 +57,7 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
     """
     if engine not in ("serial", "local"):
         raise ValueError(f"engine: expected 'serial' or 'local', got {engine!r}")
-    with _deterministic_env(deterministic):
+    with forced_on(deterministic):
         if engine == "local":
             from .sweep import run_units
             from .threads import num_threads
@@ -83,24 +81,6 @@ def run_pipeline(cfg: PipelineConfig, *, redo: tuple[str, ...] = (), progress: C
         report = write_report(cfg, ran, time.perf_counter() - t_all)
         progress(f"report: {run / 'report.md'}")
         return report
-
-
-@contextlib.contextmanager
-def _deterministic_env(on: bool):
-    """With ``on``: ``$FASTUNC_DETERMINISTIC=1`` for the block (every stage reads it; the local engine's
-    children inherit it); without, nothing changes."""
-    if not on:
-        yield
-        return
-    prev = os.environ.get(ENV)
-    os.environ[ENV] = "1"
-    try:
-        yield
-    finally:
-        if prev is None:
-            os.environ.pop(ENV, None)
-        else:
-            os.environ[ENV] = prev
 
 
 # ----------------------------------------------------------------------------------------------
